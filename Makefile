@@ -1,0 +1,36 @@
+# make demo | make test | make lab   (each creates .venv on first use)
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+# `pip install torch==2.13.0` takes the CPU wheel; a bare `torch` would pull a multi-GB CUDA build.
+TORCH ?= torch==2.13.0
+BUDGET ?= $(or $(MINIVITRL_BUDGET),lesson)
+
+.PHONY: setup demo test lab bench clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade pip
+	$(PY) -m pip install "$(TORCH)"
+	$(PY) -m pip install -e ".[dev]"
+	touch $@
+
+# The main job: RAD on cartpole-swingup at the `lesson` budget -> runs/demo/{metrics.csv,curve.png}
+demo: setup
+	if [ -f runs/demo/checkpoint.pt ]; then $(PY) -m minivitrl train --resume --out runs/demo; \
+	else $(PY) -m minivitrl train --task cartpole-swingup --method rad --seed 1 --budget $(BUDGET) --out runs/demo; fi
+	$(PY) -m minivitrl plot runs/demo --out runs/demo/curve.png
+
+test: setup
+	$(PY) -m pytest tests notebooks --nbval-lax -p no:cacheprovider
+
+lab: setup
+	$(VENV)/bin/jupyter lab notebooks
+
+bench: setup
+	$(PY) -m minivitrl bench
+
+clean:
+	rm -rf runs/demo

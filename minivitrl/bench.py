@@ -1,0 +1,127 @@
+"""`python -m minivitrl bench`: milliseconds per full agent update, and what feeds it.
+
+A full update is what the trainer runs each agent step: sample a batch from the replay
+buffer, crop it, update critic (+ encoder), actor and temperature every 2nd step, targets,
+and the auxiliary task. We time pairs of updates (one with and one without the actor step)
+and report per-update medians, so the 1-in-2 actor step is counted at its true rate.
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import resource
+import statistics
+import time
+
+import torch
+
+from .config import make_config
+from .methods import METHODS, make_agent
+from .replay import ReplayBuffer
+
+
+def machine_info() -> dict:
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "torch": torch.__version__, "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
+
+
+def filled_buffer(frame_shape, action_dim: int, capacity: int, episode_len: int = 125) -> ReplayBuffer:
+    """A buffer whose every slot is written, laid out as episodes of `episode_len` steps."""
+    buf = ReplayBuffer(frame_shape, action_dim, capacity)
+    g = torch.Generator().manual_seed(0)
+    buf.frames.fill_(128)  # touch every page, as a real full buffer would
+    buf.actions.uniform_(-1, 1, generator=g)
+    buf.rewards.uniform_(0, 1, generator=g)
+    buf.not_dones.fill_(1.0)
+    buf.step_in_episode.copy_(torch.arange(capacity) % (episode_len + 1))
+    buf.ptr, buf.size = 0, capacity
+    return buf
+
+
+def _median_iqr(xs):
+    q = statistics.quantiles(xs, n=4) if len(xs) > 1 else [xs[0]] * 3
+    return statistics.median(xs), q[2] - q[0]
+
+
+def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: ReplayBuffer) -> dict:
+    cfg = make_config("smoke", method=method, batch_size=batch_size, device=device)
+    obs_shape = (9, 100, 100)
+    agent = make_agent(method, obs_shape, buf.action_dim, cfg).to(device)
+    for s in range(4):  # warm-up: allocator, Adam state, lazy init
+        agent.update(buf.sample(batch_size, device=device), s)
+    update_ms, sample_ms = [], []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        for s in (2 * i, 2 * i + 1):
+            t1 = time.perf_counter()
+            batch = buf.sample(batch_size, device=device)
+            sample_ms.append((time.perf_counter() - t1) * 1e3)
+            agent.update(batch, s)
+        if device.startswith("cuda"):
+            torch.cuda.synchronize()
+        update_ms.append((time.perf_counter() - t0) * 1e3 / 2)
+    med, iqr = _median_iqr(update_ms)
+    return {"method": method, "batch_size": batch_size, "update_ms": round(med, 1),
+            "update_iqr_ms": round(iqr, 1), "sample_ms": round(statistics.median(sample_ms), 2),
+            "params": sum(p.numel() for p in agent.encoder.parameters())}
+
+
+def bench_env(task: str = "cartpole-swingup", steps: int = 30) -> float:
+    """Median ms of one agent step (action repeat physics steps + one 100x100 render)."""
+    from .envs import make_env
+
+    env = make_env(task, 0)
+    env.reset()
+    times = []
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        env.step(torch.zeros(env.action_dim).numpy())
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def run_bench(args) -> int:
+    info = machine_info()
+    device = "cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"
+    print(f"machine: {info['cpu']} | {info['cores']} cores | torch {info['torch']} "
+          f"({info['torch_threads']} threads) | device {device}")
+    buf = filled_buffer((3, 100, 100), 6, args.buffer_size)
+    print(f"replay buffer: {args.buffer_size:,} frames of 3x100x100 uint8 = "
+          f"{buf.nbytes / 2**30:.2f} GiB (RAD's stacked obs+next_obs layout: "
+          f"{args.buffer_size * 2 * 9 * 100 * 100 / 2**30:.1f} GiB)")
+    rows = []
+    print(f"{'method':<18}{'batch':>6}{'ms/update':>11}{'IQR':>7}{'sample ms':>11}{'enc params':>12}")
+    for method in args.methods:
+        for bs in args.batch_sizes:
+            r = bench_update(method, bs, args.repeats, device, buf)
+            rows.append(r)
+            print(f"{method:<18}{bs:>6}{r['update_ms']:>11.1f}{r['update_iqr_ms']:>7.1f}"
+                  f"{r['sample_ms']:>11.2f}{r['params']:>12,}", flush=True)
+    env_ms = bench_env()
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB on Linux
+    print(f"env step+render (cartpole-swingup, action repeat 8): {env_ms:.1f} ms/agent step")
+    print(f"peak resident memory: {peak:.2f} GiB")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"machine": info, "updates": rows, "env_step_ms": env_ms,
+                       "replay_gib": buf.nbytes / 2**30, "peak_rss_gib": peak}, f, indent=2)
+    return 0
+
+
+def add_bench_parser(sub) -> None:
+    p = sub.add_parser("bench", help="median ms per full agent update, buffer sampling, env step")
+    p.add_argument("--methods", nargs="+", default=[m for m in METHODS if m != "sac-state"],
+                   choices=[m for m in METHODS if m != "sac-state"])
+    p.add_argument("--batch-sizes", nargs="+", type=int, default=[128, 512])
+    p.add_argument("--repeats", type=int, default=10, help="timed update pairs per setting")
+    p.add_argument("--buffer-size", type=int, default=100_000, help="frames in the sampled buffer")
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--json", help="also write the figures to this JSON file")
+    p.set_defaults(func=run_bench)

@@ -1,0 +1,151 @@
+"""A replay buffer that stores every rendered frame once (lesson 02).
+
+RAD/CURL store `obs` and `next_obs` as full 9-channel stacks: each frame is kept six times,
+18 GB for 100 000 transitions of 100x100 pixels. Here slot j of a ring holds one frame
+(3x100x100 uint8, or a state vector) plus the transition that produced it; the stacks are
+rebuilt at sample time from slots j-3..j, clamped at the episode's first frame so a stack
+never mixes two episodes (the reset stack repeats the first frame, as the env does).
+100 000 slots of 3x100x100 take 3.0 GB.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+
+@dataclass
+class Batch:
+    obs: torch.Tensor        # (B, stack*C, H, W) uint8, or (B, D) float32 for states
+    action: torch.Tensor     # (B, A) float32
+    reward: torch.Tensor     # (B, 1) float32
+    next_obs: torch.Tensor
+    not_done: torch.Tensor   # (B, 1): 0 only where the episode *terminated*; 1 on truncation
+
+
+def available_memory() -> int | None:
+    """Bytes the OS can still give us (Linux MemAvailable), or None where unknown."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+class ReplayBuffer:
+    """Ring buffer of `capacity` frames; one slot per env reset or agent step.
+
+    frame_shape: one frame, e.g. (3, 100, 100) uint8 pixels or (D,) float32 states
+    (use frame_stack=1 for states: the observation then *is* the frame).
+    """
+
+    def __init__(self, frame_shape, action_dim: int, capacity: int, frame_stack: int = 3,
+                 dtype=torch.uint8):
+        if capacity <= frame_stack + 1:
+            raise ValueError(f"capacity must exceed frame_stack + 1 = {frame_stack + 1}, got {capacity}")
+        self.frame_shape, self.frame_stack = tuple(frame_shape), frame_stack
+        self.capacity, self.action_dim = capacity, action_dim
+        item = torch.empty((), dtype=dtype).element_size()
+        frame_bytes = int(np.prod(frame_shape)) * item
+        self.nbytes = capacity * (frame_bytes + 4 * (action_dim + 2) + 8)
+        free = available_memory()
+        if free is not None and self.nbytes > 0.9 * free:
+            raise MemoryError(
+                f"a replay buffer of {capacity:,} frames of shape {self.frame_shape} needs "
+                f"{self.nbytes / 2**30:.2f} GiB but only {free / 2**30:.2f} GiB is available; "
+                f"use a capacity of at most {int(0.9 * free / (self.nbytes / capacity)):,}")
+        self.frames = torch.zeros((capacity, *frame_shape), dtype=dtype)
+        self.actions = torch.zeros((capacity, action_dim), dtype=torch.float32)
+        self.rewards = torch.zeros((capacity, 1), dtype=torch.float32)
+        self.not_dones = torch.zeros((capacity, 1), dtype=torch.float32)
+        # How many frames precede this one in its episode (0 = reset frame, not a transition).
+        self.step_in_episode = torch.zeros(capacity, dtype=torch.int64)
+        self.ptr, self.size, self._episode_open = 0, 0, False
+
+    @classmethod
+    def for_env(cls, env, capacity: int) -> "ReplayBuffer":
+        if env.pixels:
+            return cls((3, env.image_size, env.image_size), env.action_dim, capacity, env.frame_stack)
+        return cls(env.observation_shape, env.action_dim, capacity, 1, torch.float32)
+
+    def __len__(self) -> int:
+        """Number of transitions that can be sampled now."""
+        return int(self._valid_slots().numel())
+
+    def _newest_frame(self, obs) -> torch.Tensor:
+        obs = torch.as_tensor(obs)
+        return obs[-self.frame_shape[0]:] if self.frame_stack > 1 else obs
+
+    def _write(self, frame, step, action=None, reward=0.0, not_done=0.0) -> None:
+        j = self.ptr
+        self.frames[j] = frame
+        self.step_in_episode[j] = step
+        self.actions[j] = 0.0 if action is None else torch.as_tensor(action, dtype=torch.float32)
+        self.rewards[j], self.not_dones[j] = float(reward), float(not_done)
+        self.ptr = (j + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
+
+    def add(self, obs, action, reward, next_obs, terminated: bool, truncated: bool) -> None:
+        """Store one transition. The first call of an episode also stores its reset frame."""
+        if not self._episode_open:
+            self._write(self._newest_frame(obs), 0)
+            self._episode_open, self._t = True, 0
+        self._t += 1
+        self._write(self._newest_frame(next_obs), self._t, action, reward, not terminated)
+        if terminated or truncated:
+            self._episode_open = False
+
+    def _valid_slots(self) -> torch.Tensor:
+        ok = self.step_in_episode[: self.size] > 0
+        if self.size == self.capacity:
+            # The `frame_stack` oldest slots may reach back (j-1..j-3) into the newest data.
+            oldest = (self.ptr + torch.arange(self.frame_stack)) % self.capacity
+            ok[oldest] = False
+        return torch.nonzero(ok).squeeze(1)
+
+    def stack_indices(self, slots: torch.Tensor) -> torch.Tensor:
+        """(B, stack+1) slot indices of frames t-stack..t, clamped at the episode's start."""
+        back = torch.arange(self.frame_stack, -1, -1)                       # stack..0
+        back = torch.minimum(back[None, :], self.step_in_episode[slots][:, None])
+        return (slots[:, None] - back) % self.capacity
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None,
+               device: str | torch.device = "cpu") -> Batch:
+        valid = self._valid_slots()
+        if valid.numel() == 0:
+            raise ValueError("the replay buffer holds no transition yet; add some before sampling")
+        slots = valid[torch.randint(valid.numel(), (batch_size,), generator=generator)]
+        frames = self.frames[self.stack_indices(slots)]                    # (B, stack+1, *frame)
+        if self.frame_stack > 1:
+            frames = frames.flatten(1, 2)                                   # stack frames on channels
+            c = self.frame_shape[0]
+            obs, next_obs = frames[:, : -c], frames[:, c:]
+        else:
+            obs, next_obs = frames[:, 0], frames[:, 1]
+
+        def put(x):
+            return x.to(device, non_blocking=True)
+        return Batch(put(obs), put(self.actions[slots]), put(self.rewards[slots]),
+                     put(next_obs), put(self.not_dones[slots]))
+
+    def state_dict(self) -> dict:
+        n = self.size
+        return {"frames": self.frames[:n].clone(), "actions": self.actions[:n].clone(),
+                "rewards": self.rewards[:n].clone(), "not_dones": self.not_dones[:n].clone(),
+                "step_in_episode": self.step_in_episode[:n].clone(), "ptr": self.ptr,
+                "size": n, "episode_open": self._episode_open, "t": getattr(self, "_t", 0)}
+
+    def load_state_dict(self, state: dict) -> None:
+        n = state["size"]
+        for name in ("frames", "actions", "rewards", "not_dones", "step_in_episode"):
+            getattr(self, name)[:n] = state[name]
+        self.ptr, self.size = state["ptr"], n
+        self._episode_open, self._t = state["episode_open"], state["t"]

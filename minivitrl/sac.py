@@ -1,0 +1,169 @@
+"""Soft Actor-Critic on top of any encoder (lessons 04-05).
+
+One update, in the order of SAC-AE/RAD (Haarnoja et al. 2018; Yarats et al. 2019):
+  critic   y = r + gamma * not_done * (min_i Q'_i(f'(s'), a') - alpha * log pi(a'|s')),
+           a' ~ pi(f(s')); loss = sum_i (Q_i(f(s), a) - y)^2      -> trains critic + encoder
+  actor    every 2 steps: loss = alpha * log pi(a|s) - min_i Q_i(f(s), a), a ~ pi,
+           on *detached* features: the actor's gradient never reaches the encoder
+  alpha    loss = -alpha * (log pi + target_entropy), target_entropy = -|A|
+  targets  every 2 steps: Q' <- EMA(Q, 0.01), f' <- EMA(f, 0.05)
+  auxiliary (if any): its own loss and optimiser on encoder + head (lesson 07).
+The encoder f is whatever `make_agent` plugs in; this file never looks inside it.
+"""
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .augment import center_crop, random_crop
+from .config import Config
+from .utils import mlp, orthogonal_init, soft_update_params
+
+
+class Actor(nn.Module):
+    """Tanh-squashed Gaussian policy; log-std squashed into [log_std_min, log_std_max]."""
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int,
+                 log_std_min: float = -10.0, log_std_max: float = 2.0):
+        super().__init__()
+        self.trunk = mlp(feature_dim, hidden_dim, 2 * action_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+        self.apply(orthogonal_init)
+
+    def forward(self, h: torch.Tensor, deterministic: bool = False):
+        """-> (action in [-1, 1], log pi(action) or None when deterministic)."""
+        mu, log_std = self.trunk(h).chunk(2, dim=-1)
+        if deterministic:
+            return torch.tanh(mu), None
+        log_std = torch.tanh(log_std)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
+        noise = torch.randn_like(mu)
+        u = mu + noise * log_std.exp()
+        action = torch.tanh(u)
+        # log N(u; mu, std) minus the log-Jacobian of tanh (SAC paper, appendix C).
+        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
+        log_prob = log_prob - torch.log(1 - action.pow(2) + 1e-6).sum(-1, keepdim=True)
+        return action, log_prob
+
+
+class Critic(nn.Module):
+    """Two independent Q-networks on (feature, action): clipped double Q (TD3/SAC)."""
+
+    def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int):
+        super().__init__()
+        self.q1 = mlp(feature_dim + action_dim, hidden_dim, 1)
+        self.q2 = mlp(feature_dim + action_dim, hidden_dim, 1)
+        self.apply(orthogonal_init)
+
+    def forward(self, h: torch.Tensor, action: torch.Tensor):
+        x = torch.cat([h, action], dim=-1)
+        return self.q1(x), self.q2(x)
+
+
+class SACAgent(nn.Module):
+    """SAC with a pluggable encoder and an optional auxiliary task (see module docstring)."""
+
+    def __init__(self, encoder: nn.Module, action_dim: int, cfg: Config, pixels: bool = True,
+                 aux: nn.Module | None = None):
+        super().__init__()
+        self.cfg, self.pixels, self.action_dim = cfg, pixels, action_dim
+        self.encoder = encoder
+        self.encoder_target = copy.deepcopy(encoder).requires_grad_(False)
+        d = encoder.feature_dim
+        self.actor = Actor(d, action_dim, cfg.hidden_dim, cfg.log_std_min, cfg.log_std_max)
+        self.critic = Critic(d, action_dim, cfg.hidden_dim)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
+        self.target_entropy = -float(action_dim)
+        self.aux = aux
+        # The encoder learns from the critic (and the auxiliary loss); never from the actor.
+        self.critic_opt = torch.optim.Adam([*self.critic.parameters(), *self.encoder.parameters()],
+                                           lr=cfg.lr)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
+        self.aux_opt = None
+        if aux is not None:
+            self.aux_opt = torch.optim.Adam([*self.encoder.parameters(), *aux.parameters()], lr=cfg.lr)
+
+    @property
+    def alpha(self) -> torch.Tensor:
+        return self.log_alpha.exp()
+
+    def optimizers(self) -> dict:
+        opts = {"critic": self.critic_opt, "actor": self.actor_opt, "alpha": self.alpha_opt}
+        if self.aux_opt is not None:
+            opts["aux"] = self.aux_opt
+        return opts
+
+    def crop(self, obs: torch.Tensor) -> torch.Tensor:
+        return random_crop(obs, self.cfg.crop_size) if self.pixels else obs
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = False):
+        """One observation (numpy or tensor, uncropped) -> action as a numpy array."""
+        device = self.log_alpha.device
+        obs = torch.as_tensor(obs, device=device).unsqueeze(0)
+        if self.pixels:
+            obs = center_crop(obs, self.cfg.crop_size)
+        action, _ = self.actor(self.encoder(obs), deterministic=deterministic)
+        return action[0].cpu().numpy()
+
+    def update_critic(self, obs, action, reward, next_obs, not_done):
+        with torch.no_grad():
+            next_action, next_log_prob = self.actor(self.encoder(next_obs))
+            tq1, tq2 = self.critic_target(self.encoder_target(next_obs), next_action)
+            target_v = torch.min(tq1, tq2) - self.alpha.detach() * next_log_prob
+            target_q = reward + not_done * self.cfg.discount * target_v
+        h = self.encoder(obs)
+        q1, q2 = self.critic(h, action)
+        loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        self.critic_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.critic_opt.step()
+        return h.detach(), {"critic_loss": loss.item(), "q": q1.mean().item()}
+
+    def update_actor_and_alpha(self, h: torch.Tensor) -> dict:
+        """`h` is detached, so this step leaves the encoder's weights untouched."""
+        action, log_prob = self.actor(h)
+        q1, q2 = self.critic(h, action)
+        actor_loss = (self.alpha.detach() * log_prob - torch.min(q1, q2)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        # Raise alpha when the policy's entropy (-log pi) is below the target, lower it above.
+        alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
+        self.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        self.alpha_opt.step()
+        return {"actor_loss": actor_loss.item(), "alpha_loss": alpha_loss.item(),
+                "entropy": -log_prob.mean().item()}
+
+    def update_targets(self) -> None:
+        soft_update_params(self.critic, self.critic_target, self.cfg.critic_tau)
+        soft_update_params(self.encoder, self.encoder_target, self.cfg.encoder_tau)
+
+    def update_aux(self, obs: torch.Tensor, raw_obs: torch.Tensor) -> dict:
+        loss, info = self.aux.loss(obs, raw_obs, self.encoder, self.encoder_target)
+        self.aux_opt.zero_grad(set_to_none=True)
+        loss.backward()
+        self.aux_opt.step()
+        return {"aux_loss": loss.item(), **info}
+
+    def update(self, batch, step: int) -> dict:
+        """One full agent update on a replay batch; returns scalar metrics."""
+        obs, next_obs = self.crop(batch.obs), self.crop(batch.next_obs)
+        # The actor's features come from the critic's encoder pass, detached: this saves
+        # one encoder forward per update (the encoder moved one Adam step since, as in DrQ).
+        h, metrics = self.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
+        if step % self.cfg.actor_update_every == 0:
+            metrics.update(self.update_actor_and_alpha(h))
+        if step % self.cfg.target_update_every == 0:
+            self.update_targets()
+        if self.aux is not None:
+            metrics.update(self.update_aux(obs, batch.obs))
+        metrics["temperature"] = self.alpha.item()
+        return metrics

@@ -1,0 +1,70 @@
+"""Small helpers shared by the agent and the trainer (lessons 04-05)."""
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import torch
+from torch import nn
+
+
+def soft_update_params(net: nn.Module, target: nn.Module, tau: float) -> None:
+    """Polyak average, target <- tau * online + (1 - tau) * target.
+
+    The paper's Eq. (EMA) writes the weights the other way round; every codebase it builds
+    on (SAC-AE, RAD, CURL) uses this form, with tau = 0.01 critic and 0.05 encoder (NOTES 3).
+    """
+    with torch.no_grad():
+        online = [p for p in net.parameters()]
+        targets = [p for p in target.parameters()]
+        if online:
+            torch._foreach_lerp_(targets, online, tau)
+
+
+def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
+    """Linear-ReLU-Linear-ReLU-Linear, the SAC-AE trunk for actor and critic."""
+    return nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(inplace=True),
+                         nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+                         nn.Linear(hidden, out_dim))
+
+
+def orthogonal_init(module: nn.Module) -> None:
+    """Orthogonal weights, zero biases: the initialisation SAC-AE and DrQ use."""
+    if isinstance(module, (nn.Linear, nn.Conv2d)):
+        nn.init.orthogonal_(module.weight.data, gain=nn.init.calculate_gain("relu")
+                            if isinstance(module, nn.Conv2d) else 1.0)
+        if module.bias is not None:
+            module.bias.data.zero_()
+
+
+def set_seed(seed: int) -> None:
+    """Seed Python, NumPy and torch: the same seed on the same machine gives the same run."""
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def pick_device(device: str = "auto") -> torch.device:
+    """'auto' takes CUDA when present, else the CPU; 'cuda' without a GPU is an error."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError("--device cuda was asked for but torch sees no CUDA GPU; use cpu or auto")
+    return torch.device(device)
+
+
+def rng_states() -> dict:
+    """Every RNG the trainer draws from, for a checkpoint that resumes bit-for-bit."""
+    state = {"python": random.getstate(), "numpy": np.random.get_state(),
+             "torch": torch.get_rng_state()}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_states(state: dict) -> None:
+    random.setstate(state["python"])
+    np.random.set_state(state["numpy"])
+    torch.set_rng_state(state["torch"])
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
