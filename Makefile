@@ -1,4 +1,4 @@
-# make demo | make test | make lab   (each creates .venv on first use)
+# make demo | make test | make lab | make exercises   (each creates .venv on first use)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 TORCH ?= torch==2.13.0
 BUDGET ?= $(or $(MINIVITRL_BUDGET),lesson)
 
-.PHONY: setup demo test lab bench clean
+.PHONY: setup demo test exercises lab bench clean
 
 setup: $(VENV)/.installed
 
@@ -24,7 +24,11 @@ demo: setup
 	$(PY) -m minivitrl plot runs/demo --out runs/demo/curve.png
 
 test: setup
-	$(PY) -m pytest tests notebooks --nbval-lax -p no:cacheprovider
+	$(PY) -m pytest tests notebooks solutions --nbval-lax -p no:cacheprovider
+
+# Regenerate exercises/ from solutions/ (tests/test_exercises.py fails when they differ)
+exercises: setup
+	$(PY) tools/make_exercises.py
 
 lab: setup
 	$(VENV)/bin/jupyter lab notebooks

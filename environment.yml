@@ -7,7 +7,7 @@ dependencies:
   - python=3.11
   - pip
   - pip:
-      - torch>=2.1
+      - torch>=2.4
       - dm-control>=1.0.14
       - mujoco>=3.0
       - numpy>=1.24

@@ -19,6 +19,7 @@ import torch
 from .config import make_config
 from .methods import METHODS, make_agent
 from .replay import ReplayBuffer
+from .utils import bf16_supported
 
 
 def machine_info() -> dict:
@@ -29,6 +30,7 @@ def machine_info() -> dict:
     except (OSError, StopIteration):
         pass
     return {"cpu": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "bf16_native": bf16_supported(torch.device("cpu")),
             "torch": torch.__version__, "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
@@ -50,27 +52,46 @@ def _median_iqr(xs):
     return statistics.median(xs), q[2] - q[0]
 
 
-def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: ReplayBuffer) -> dict:
-    cfg = make_config("smoke", method=method, batch_size=batch_size, device=device)
-    obs_shape = (9, 100, 100)
-    agent = make_agent(method, obs_shape, buf.action_dim, cfg).to(device)
-    for s in range(4):  # warm-up: allocator, Adam state, lazy init
-        agent.update(buf.sample(batch_size, device=device), s)
-    update_ms, sample_ms = [], []
+def _time_pair(agent, buf, batch_size, i, sample_ms) -> float:
+    """ms per update over two updates (steps 2i, 2i+1: one with the actor step, one without)."""
+    t0 = time.perf_counter()
+    for s in (2 * i, 2 * i + 1):
+        t1 = time.perf_counter()
+        batch = buf.sample(batch_size, device=agent.device)
+        sample_ms.append((time.perf_counter() - t1) * 1e3)
+        agent.update(batch, s)
+    if agent.device.type == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t0) * 1e3 / 2
+
+
+def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: ReplayBuffer,
+                 precision: str = "auto", baseline: bool = True) -> dict:
+    """Median ms per full update for `precision`, interleaved with plain fp32 (the baseline)
+    so that both see the same machine load; the ratio is the speed-up of the fast path."""
+    agents = {"fast": make_agent(method, (9, 100, 100), buf.action_dim, make_config(
+        "smoke", method=method, batch_size=batch_size, device=device, precision=precision))}
+    if baseline:
+        agents["fp32"] = make_agent(method, (9, 100, 100), buf.action_dim, make_config(
+            "smoke", method=method, batch_size=batch_size, device=device, precision="fp32"))
+    for agent in agents.values():
+        for s in range(4):  # warm-up: allocator, Adam state, lazy init
+            agent.update(buf.sample(batch_size, device=agent.device), s)
+    times = {k: [] for k in agents}
+    sample_ms: list[float] = []
     for i in range(repeats):
-        t0 = time.perf_counter()
-        for s in (2 * i, 2 * i + 1):
-            t1 = time.perf_counter()
-            batch = buf.sample(batch_size, device=device)
-            sample_ms.append((time.perf_counter() - t1) * 1e3)
-            agent.update(batch, s)
-        if device.startswith("cuda"):
-            torch.cuda.synchronize()
-        update_ms.append((time.perf_counter() - t0) * 1e3 / 2)
-    med, iqr = _median_iqr(update_ms)
-    return {"method": method, "batch_size": batch_size, "update_ms": round(med, 1),
-            "update_iqr_ms": round(iqr, 1), "sample_ms": round(statistics.median(sample_ms), 2),
-            "params": sum(p.numel() for p in agent.encoder.parameters())}
+        for name, agent in agents.items():
+            times[name].append(_time_pair(agent, buf, batch_size, i, sample_ms))
+    med, iqr = _median_iqr(times["fast"])
+    row = {"method": method, "batch_size": batch_size,
+           "precision": "bf16" if agents["fast"].bf16 else "fp32",
+           "update_ms": round(med, 1), "update_iqr_ms": round(iqr, 1),
+           "sample_ms": round(statistics.median(sample_ms), 2),
+           "params": sum(p.numel() for p in agents["fast"].encoder.parameters())}
+    if baseline:
+        row["fp32_ms"] = round(statistics.median(times["fp32"]), 1)
+        row["speedup"] = round(row["fp32_ms"] / med, 2)
+    return row
 
 
 def bench_env(task: str = "cartpole-swingup", steps: int = 30) -> float:
@@ -90,20 +111,22 @@ def bench_env(task: str = "cartpole-swingup", steps: int = 30) -> float:
 def run_bench(args) -> int:
     info = machine_info()
     device = "cuda" if torch.cuda.is_available() and args.device != "cpu" else "cpu"
-    print(f"machine: {info['cpu']} | {info['cores']} cores | torch {info['torch']} "
+    print(f"machine: {info['cpu']} | {info['cores']} cores | bf16 native: {info['bf16_native']} | torch {info['torch']} "
           f"({info['torch_threads']} threads) | device {device}")
     buf = filled_buffer((3, 100, 100), 6, args.buffer_size)
     print(f"replay buffer: {args.buffer_size:,} frames of 3x100x100 uint8 = "
           f"{buf.nbytes / 2**30:.2f} GiB (RAD's stacked obs+next_obs layout: "
           f"{args.buffer_size * 2 * 9 * 100 * 100 / 2**30:.1f} GiB)")
     rows = []
-    print(f"{'method':<18}{'batch':>6}{'ms/update':>11}{'IQR':>7}{'sample ms':>11}{'enc params':>12}")
+    print(f"{'method':<17}{'batch':>6}{'prec':>6}{'ms/update':>11}{'IQR':>7}{'fp32 ms':>9}"
+          f"{'speedup':>9}{'sample ms':>11}{'enc params':>12}")
     for method in args.methods:
         for bs in args.batch_sizes:
-            r = bench_update(method, bs, args.repeats, device, buf)
+            r = bench_update(method, bs, args.repeats, device, buf, args.precision)
             rows.append(r)
-            print(f"{method:<18}{bs:>6}{r['update_ms']:>11.1f}{r['update_iqr_ms']:>7.1f}"
-                  f"{r['sample_ms']:>11.2f}{r['params']:>12,}", flush=True)
+            print(f"{method:<17}{bs:>6}{r['precision']:>6}{r['update_ms']:>11.1f}{r['update_iqr_ms']:>7.1f}"
+                  f"{r['fp32_ms']:>9.1f}{r['speedup']:>8.2f}x{r['sample_ms']:>11.2f}{r['params']:>12,}",
+                  flush=True)
     env_ms = bench_env()
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB on Linux
     print(f"env step+render (cartpole-swingup, action repeat 8): {env_ms:.1f} ms/agent step")
@@ -123,5 +146,7 @@ def add_bench_parser(sub) -> None:
     p.add_argument("--repeats", type=int, default=10, help="timed update pairs per setting")
     p.add_argument("--buffer-size", type=int, default=100_000, help="frames in the sampled buffer")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+                   help="the fast path to time; plain fp32 is always timed beside it")
     p.add_argument("--json", help="also write the figures to this JSON file")
     p.set_defaults(func=run_bench)

@@ -29,6 +29,16 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _check_device(device: str) -> None:
+    """A bad --device is a one-line usage error, not a traceback from inside the trainer."""
+    from .utils import pick_device
+
+    try:
+        pick_device(device)
+    except RuntimeError:  # torch.device() rejects the string itself
+        raise ValueError(f"unknown device {device!r}; valid: auto, cpu, cuda, cuda:N") from None
+
+
 def _train(args) -> int:
     from .envs import check_task
     from .methods import check_method
@@ -46,6 +56,7 @@ def _train(args) -> int:
             if overrides["method"] is not None:
                 check_method(overrides["method"])
             cfg = make_config(overrides.pop("budget") or default_budget(), **overrides)
+            _check_device(cfg.device)
         except ValueError as exc:
             return _fail(str(exc))
     try:

@@ -23,6 +23,7 @@ class Config:
     budget: str = "lesson"
     out: str = ""                    # run folder; empty = runs/{task}-{method}-s{seed}
     device: str = "auto"             # auto | cpu | cuda
+    precision: str = "auto"          # auto | fp32 | bf16 (auto: bf16 where it is native and pays)
     # environment (Table II)
     action_repeat: int = 0           # 0 = the paper's per-task value
     image_size: int = 100
@@ -49,6 +50,22 @@ class Config:
     target_update_every: int = 2
     log_std_min: float = -10.0
     log_std_max: float = 2.0
+    # ViT encoder (Table II; lesson 06)
+    patch_size: int = 12             # 84 / 12 = 7 -> 49 tokens
+    vit_dim: int = 128
+    vit_depth: int = 4
+    vit_heads: int = 8
+    vit_mlp_dim: int = 128
+    # auxiliary tasks (Table II and appendix; lesson 07)
+    mae_mask_ratio: float = 0.75
+    mae_decoder_dim: int = 64
+    mae_decoder_depth: int = 2
+    mae_decoder_heads: int = 4
+    d2v_mask_ratio: float = 0.4
+    d2v_top_k: int = 2
+    d2v_beta: float = 2.0
+    d2v_target: str = "mean"         # mean of top K (Data2Vec) | sum: the paper's sum over K+1 (NOTES 2)
+    contrastive_batch: int = 128
 
     def resolved_action_repeat(self) -> int:
         return self.action_repeat or ACTION_REPEAT.get(self.task, 2)
@@ -105,6 +122,8 @@ def make_config(budget: str | None = None, **overrides) -> Config:
     for name in ("steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} must be a positive number, got {getattr(cfg, name)}")
+    if cfg.precision not in ("auto", "fp32", "bf16"):
+        raise ValueError(f"unknown precision {cfg.precision!r}; valid: auto, fp32, bf16")
     if cfg.init_steps < 0:
         raise ValueError(f"init_steps must be >= 0, got {cfg.init_steps}")
     if not cfg.out:

@@ -29,6 +29,7 @@ class CNNEncoder(nn.Module):
         self.fc = nn.Linear(filters * side * side, feature_dim)
         self.ln = nn.LayerNorm(feature_dim)
         self.feature_dim = feature_dim
+        self.prefers_bf16 = True  # conv forward+backward ~2x faster under bf16 autocast (bench)
         self.apply(orthogonal_init)
 
     def forward_conv(self, obs: torch.Tensor) -> torch.Tensor:

@@ -1,17 +1,49 @@
 """The methods registry: a name -> (encoder, auxiliary task) for the same SAC (lesson 05).
 
 The RL update is identical for every method of the paper; only the encoder and the
-auxiliary loss change (paper Fig. 1), so a method is just a recipe for those two.
+auxiliary loss change (paper Fig. 1), so a method is just a recipe for those two:
+  rad              CNN, random crop, no auxiliary loss (Laskin et al. 2020)
+  vit              the paper's ViT (lesson 06), no auxiliary loss
+  vit-mae          ViT + masked autoencoder (lesson 07)
+  vit-data2vec     ViT + Data2Vec, momentum-encoder teacher (lesson 07)
+  vit-contrastive  ViT + CURL-style momentum contrastive loss (lesson 07)
+  sac-state        SAC on the proprioceptive state vector, no pixels
 """
 from __future__ import annotations
 
+from .auxiliary import MAE, Contrastive, Data2Vec
 from .config import Config
 from .encoders import CNNEncoder, IdentityEncoder
 from .sac import SACAgent
+from .vit import ViTEncoder
 
 
 def _rad(cfg: Config, obs_shape, action_dim):
     return CNNEncoder(obs_shape[0], cfg.crop_size, cfg.feature_dim), None
+
+
+def _vit(cfg: Config, obs_shape, action_dim):
+    return ViTEncoder(obs_shape[0], cfg.crop_size, cfg.patch_size, cfg.vit_dim, cfg.vit_depth,
+                      cfg.vit_heads, cfg.vit_mlp_dim, cfg.feature_dim), None
+
+
+def _vit_mae(cfg: Config, obs_shape, action_dim):
+    encoder, _ = _vit(cfg, obs_shape, action_dim)
+    return encoder, MAE(encoder.num_patches, cfg.patch_size, obs_shape[0], cfg.vit_dim,
+                        cfg.mae_mask_ratio, cfg.mae_decoder_dim, cfg.mae_decoder_depth,
+                        cfg.mae_decoder_heads)
+
+
+def _vit_data2vec(cfg: Config, obs_shape, action_dim):
+    encoder, _ = _vit(cfg, obs_shape, action_dim)
+    return encoder, Data2Vec(cfg.vit_dim, cfg.d2v_mask_ratio, cfg.d2v_top_k, cfg.d2v_beta,
+                             cfg.d2v_target)
+
+
+def _vit_contrastive(cfg: Config, obs_shape, action_dim):
+    encoder, _ = _vit(cfg, obs_shape, action_dim)
+    return encoder, Contrastive(cfg.vit_dim, encoder.num_patches, cfg.feature_dim,
+                                  cfg.contrastive_batch, cfg.crop_size)
 
 
 def _sac_state(cfg: Config, obs_shape, action_dim):
@@ -21,6 +53,10 @@ def _sac_state(cfg: Config, obs_shape, action_dim):
 # name -> (builds encoder and aux, uses pixels)
 METHODS = {
     "rad": (_rad, True),
+    "vit": (_vit, True),
+    "vit-mae": (_vit_mae, True),
+    "vit-data2vec": (_vit_data2vec, True),
+    "vit-contrastive": (_vit_contrastive, True),
     "sac-state": (_sac_state, False),
 }
 

@@ -62,7 +62,7 @@ class ReplayBuffer:
                 f"a replay buffer of {capacity:,} frames of shape {self.frame_shape} needs "
                 f"{self.nbytes / 2**30:.2f} GiB but only {free / 2**30:.2f} GiB is available; "
                 f"use a capacity of at most {int(0.9 * free / (self.nbytes / capacity)):,}")
-        self.frames = torch.zeros((capacity, *frame_shape), dtype=dtype)
+        self.frames = torch.empty((capacity, *frame_shape), dtype=dtype)  # pages claimed as filled
         self.actions = torch.zeros((capacity, action_dim), dtype=torch.float32)
         self.rewards = torch.zeros((capacity, 1), dtype=torch.float32)
         self.not_dones = torch.zeros((capacity, 1), dtype=torch.float32)

@@ -21,7 +21,13 @@ from torch import nn
 
 from .augment import center_crop, random_crop
 from .config import Config
-from .utils import mlp, orthogonal_init, soft_update_params
+from .utils import mlp, orthogonal_init, pick_device, resolve_precision, soft_update_params
+
+
+def adam(params, lr: float, betas=(0.9, 0.999)) -> torch.optim.Adam:
+    """Adam with the fused kernel: one pass over all tensors instead of ~10 small ops per
+    tensor; on a 2-core CPU this cut the optimiser step of ~10M parameters about 7x (lesson 09)."""
+    return torch.optim.Adam(params, lr=lr, betas=betas, fused=True)
 
 
 class Actor(nn.Module):
@@ -80,14 +86,17 @@ class SACAgent(nn.Module):
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
         self.target_entropy = -float(action_dim)
         self.aux = aux
+        self.device = pick_device(cfg.device)
+        self.to(self.device)
+        self.bf16 = resolve_precision(cfg.precision, self.device,
+                                      getattr(encoder, "prefers_bf16", False)) == "bf16"
         # The encoder learns from the critic (and the auxiliary loss); never from the actor.
-        self.critic_opt = torch.optim.Adam([*self.critic.parameters(), *self.encoder.parameters()],
-                                           lr=cfg.lr)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.lr)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
+        self.critic_opt = adam([*self.critic.parameters(), *self.encoder.parameters()], cfg.lr)
+        self.actor_opt = adam(self.actor.parameters(), cfg.lr)
+        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
         self.aux_opt = None
         if aux is not None:
-            self.aux_opt = torch.optim.Adam([*self.encoder.parameters(), *aux.parameters()], lr=cfg.lr)
+            self.aux_opt = adam([*self.encoder.parameters(), *aux.parameters()], cfg.lr)
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -99,26 +108,34 @@ class SACAgent(nn.Module):
             opts["aux"] = self.aux_opt
         return opts
 
+    def autocast(self):
+        """bf16 autocast around the encoder-side work where it pays (lesson 09); the SAC
+        heads, losses and optimiser steps stay in fp32."""
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
+
+    def encode(self, encoder: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        with self.autocast():
+            return encoder(obs).float()
+
     def crop(self, obs: torch.Tensor) -> torch.Tensor:
         return random_crop(obs, self.cfg.crop_size) if self.pixels else obs
 
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
         """One observation (numpy or tensor, uncropped) -> action as a numpy array."""
-        device = self.log_alpha.device
-        obs = torch.as_tensor(obs, device=device).unsqueeze(0)
+        obs = torch.as_tensor(obs, device=self.device).unsqueeze(0)
         if self.pixels:
             obs = center_crop(obs, self.cfg.crop_size)
-        action, _ = self.actor(self.encoder(obs), deterministic=deterministic)
+        action, _ = self.actor(self.encode(self.encoder, obs), deterministic=deterministic)
         return action[0].cpu().numpy()
 
     def update_critic(self, obs, action, reward, next_obs, not_done):
         with torch.no_grad():
-            next_action, next_log_prob = self.actor(self.encoder(next_obs))
-            tq1, tq2 = self.critic_target(self.encoder_target(next_obs), next_action)
+            next_action, next_log_prob = self.actor(self.encode(self.encoder, next_obs))
+            tq1, tq2 = self.critic_target(self.encode(self.encoder_target, next_obs), next_action)
             target_v = torch.min(tq1, tq2) - self.alpha.detach() * next_log_prob
             target_q = reward + not_done * self.cfg.discount * target_v
-        h = self.encoder(obs)
+        h = self.encode(self.encoder, obs)
         q1, q2 = self.critic(h, action)
         loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
         self.critic_opt.zero_grad(set_to_none=True)
@@ -129,10 +146,12 @@ class SACAgent(nn.Module):
     def update_actor_and_alpha(self, h: torch.Tensor) -> dict:
         """`h` is detached, so this step leaves the encoder's weights untouched."""
         action, log_prob = self.actor(h)
+        self.critic.requires_grad_(False)  # dQ/da is needed, dQ/dweights is not: skip them
         q1, q2 = self.critic(h, action)
         actor_loss = (self.alpha.detach() * log_prob - torch.min(q1, q2)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
+        self.critic.requires_grad_(True)
         self.actor_opt.step()
         # Raise alpha when the policy's entropy (-log pi) is below the target, lower it above.
         alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
@@ -147,7 +166,9 @@ class SACAgent(nn.Module):
         soft_update_params(self.encoder, self.encoder_target, self.cfg.encoder_tau)
 
     def update_aux(self, obs: torch.Tensor, raw_obs: torch.Tensor) -> dict:
-        loss, info = self.aux.loss(obs, raw_obs, self.encoder, self.encoder_target)
+        with self.autocast():
+            loss, info = self.aux.loss(obs, raw_obs, self.encoder, self.encoder_target)
+        loss = loss.float()
         self.aux_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.aux_opt.step()

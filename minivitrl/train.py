@@ -23,7 +23,7 @@ from .config import Config, make_config
 from .envs import check_task, make_env
 from .methods import check_method, make_agent, uses_pixels
 from .replay import ReplayBuffer
-from .utils import pick_device, rng_states, set_rng_states, set_seed
+from .utils import rng_states, set_rng_states, set_seed
 
 COLUMNS = ["kind", "step", "frame", "episode", "episode_reward", "eval_mean", "eval_std",
            "critic_loss", "actor_loss", "alpha_loss", "aux_loss", "entropy", "q",
@@ -109,11 +109,10 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "config.json").write_text(json.dumps(cfg.to_dict(), indent=2))
 
-    device = pick_device(cfg.device)
     set_seed(cfg.seed)
     env = make_env(cfg.task, cfg.seed, **_env_kwargs(cfg))
     eval_env = make_env(cfg.task, cfg.seed + 100_000, **_env_kwargs(cfg))
-    agent = make_agent(cfg.method, env.observation_shape, env.action_dim, cfg).to(device)
+    agent = make_agent(cfg.method, env.observation_shape, env.action_dim, cfg)
     buffer = ReplayBuffer.for_env(env, cfg.replay_capacity)
     repeat = env.action_repeat
     step, episode, next_eval, elapsed = 0, 0, 0, 0.0
@@ -164,7 +163,7 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         buffer.add(obs, action, reward, next_obs, terminated, truncated)
         obs, ep_reward, step, ep_steps = next_obs, ep_reward + reward, step + 1, ep_steps + 1
         if step > cfg.init_steps:
-            metrics = agent.update(buffer.sample(cfg.batch_size, device=device), step)
+            metrics = agent.update(buffer.sample(cfg.batch_size, device=agent.device), step)
             _check_finite(metrics, step, run_dir)
             ep_metrics.append(metrics)
         bar.update(1)

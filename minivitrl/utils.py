@@ -53,6 +53,25 @@ def pick_device(device: str = "auto") -> torch.device:
     return torch.device(device)
 
 
+def bf16_supported(device: torch.device) -> bool:
+    """Native bf16 matmuls: AMX or AVX-512-BF16 on a CPU, compute capability >= 8 on CUDA.
+    Elsewhere bf16 is emulated and slower than fp32, so `auto` keeps fp32 there."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    cpu = torch.cpu
+    return any(getattr(cpu, name, lambda: False)()
+               for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
+
+
+def resolve_precision(precision: str, device: torch.device, prefers_bf16: bool) -> str:
+    """'auto' -> 'bf16' for encoders measured faster in bf16 on hardware that has it."""
+    if precision not in ("auto", "fp32", "bf16"):
+        raise ValueError(f"unknown precision {precision!r}; valid: auto, fp32, bf16")
+    if precision == "auto":
+        return "bf16" if prefers_bf16 and bf16_supported(device) else "fp32"
+    return precision
+
+
 def rng_states() -> dict:
     """Every RNG the trainer draws from, for a checkpoint that resumes bit-for-bit."""
     state = {"python": random.getstate(), "numpy": np.random.get_state(),
