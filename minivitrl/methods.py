@@ -1,4 +1,4 @@
-"""The methods registry: a name -> (encoder, auxiliary task) for the same SAC (lesson 05).
+"""The methods registry: a name -> (encoder, auxiliary task) for the same SAC (lessons 05, 07).
 
 The RL update is identical for every method of the paper; only the encoder and the
 auxiliary loss change (paper Fig. 1), so a method is just a recipe for those two:

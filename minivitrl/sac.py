@@ -147,11 +147,13 @@ class SACAgent(nn.Module):
         """`h` is detached, so this step leaves the encoder's weights untouched."""
         action, log_prob = self.actor(h)
         self.critic.requires_grad_(False)  # dQ/da is needed, dQ/dweights is not: skip them
-        q1, q2 = self.critic(h, action)
-        actor_loss = (self.alpha.detach() * log_prob - torch.min(q1, q2)).mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.critic.requires_grad_(True)
+        try:
+            q1, q2 = self.critic(h, action)
+            actor_loss = (self.alpha.detach() * log_prob - torch.min(q1, q2)).mean()
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+        finally:
+            self.critic.requires_grad_(True)
         self.actor_opt.step()
         # Raise alpha when the policy's entropy (-log pi) is below the target, lower it above.
         alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
