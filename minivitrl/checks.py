@@ -62,6 +62,14 @@ class _Checker:
     def ok(self) -> None:
         self.passed += 1
 
+    def no_loops(self, advice: str) -> None:
+        """Fail, saying `advice`, if the learner's function has a Python loop."""
+        loops = _python_loops(self.fn)
+        if loops:
+            self.fail(f"the function uses {', '.join(loops)}: {advice}")
+        else:
+            self.ok()
+
     def fail(self, message: str) -> None:
         self.failures.append(message)
 
@@ -508,12 +516,8 @@ def check_random_crop(fn) -> None:
     generator makes it reproducible, and that the input is left untouched."""
     chk = _Checker(fn, "random crop")
     real = _cartpole_observations(3, n_steps=1)[-1]
-    loops = _python_loops(fn)
-    if loops:
-        chk.fail(f"the function uses {', '.join(loops)}: crop the whole batch at once "
-                 f"(one offset tensor per axis, then unfold + advanced indexing or gather)")
-    else:
-        chk.ok()
+    chk.no_loops("crop the whole batch at once (one offset tensor per axis, then unfold + "
+                 "advanced indexing or gather)")
     for b, c, hw, size in ((2048, 3, 100, 84), (256, 9, 100, 84), (512, 3, 88, 84), (256, 9, 100, 64),
                            (1, 9, 100, 84)):
         case = f"a (B={b}, C={c}, {hw}x{hw}) uint8 batch cropped to {size}x{size}"
@@ -858,12 +862,8 @@ def check_random_masking(fn) -> None:
     ids_restore), for several sizes and ratios; 4096 masks must hide every position equally
     often; torch.manual_seed must make it reproducible."""
     chk = _Checker(fn, "random masking")
-    loops = _python_loops(fn)
-    if loops:
-        chk.fail(f"the function uses {', '.join(loops)}: mask the whole batch at once (argsort of a "
-                 f"(batch_size, num_tokens) noise tensor), no per-sample loop")
-    else:
-        chk.ok()
+    chk.no_loops("mask the whole batch at once (argsort of a (batch_size, num_tokens) noise "
+                 "tensor), no per-sample loop")
     for b, n, ratio in ((256, 49, 0.75), (256, 49, 0.4), (64, 49, 0.0), (128, 16, 0.9), (1, 49, 0.75),
                         (4096, 49, 0.75)):
         case, m = f"batch_size={b}, num_tokens={n}, ratio={ratio}", round(ratio * n)

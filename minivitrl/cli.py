@@ -18,8 +18,7 @@ def _train_parser(sub) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     for f in dataclasses.fields(Config):
         flag = "--" + f.name.replace("_", "-")
-        default = {"budget": None}.get(f.name, None)
-        p.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=default,
+        p.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=None,
                        help=f"default: {f.default!r}" + (f" (budget: $MINIVITRL_BUDGET or lesson)"
                                                           if f.name == "budget" else ""))
 
