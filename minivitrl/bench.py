@@ -19,7 +19,7 @@ import torch
 from .config import make_config
 from .methods import METHODS, make_agent
 from .replay import ReplayBuffer
-from .utils import bf16_supported
+from .utils import PRECISIONS, bf16_supported
 
 
 def machine_info() -> dict:
@@ -71,7 +71,7 @@ def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: R
     so that both see the same machine load; the ratio is the speed-up of the fast path."""
     agents = {"fast": make_agent(method, (9, 100, 100), buf.action_dim, make_config(
         "smoke", method=method, batch_size=batch_size, device=device, precision=precision))}
-    if baseline:
+    if baseline and agents["fast"].bf16:  # an fp32 fast path *is* the baseline: time it once
         agents["fp32"] = make_agent(method, (9, 100, 100), buf.action_dim, make_config(
             "smoke", method=method, batch_size=batch_size, device=device, precision="fp32"))
     for agent in agents.values():
@@ -89,7 +89,7 @@ def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: R
            "sample_ms": round(statistics.median(sample_ms), 2),
            "params": sum(p.numel() for p in agents["fast"].encoder.parameters())}
     if baseline:
-        row["fp32_ms"] = round(statistics.median(times["fp32"]), 1)
+        row["fp32_ms"] = round(statistics.median(times.get("fp32", times["fast"])), 1)
         row["speedup"] = round(row["fp32_ms"] / med, 2)
     return row
 
@@ -146,7 +146,7 @@ def add_bench_parser(sub) -> None:
     p.add_argument("--repeats", type=int, default=10, help="timed update pairs per setting")
     p.add_argument("--buffer-size", type=int, default=100_000, help="frames in the sampled buffer")
     p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
-    p.add_argument("--precision", default="auto", choices=["auto", "fp32", "bf16"],
+    p.add_argument("--precision", default="auto", choices=PRECISIONS,
                    help="the fast path to time; plain fp32 is always timed beside it")
     p.add_argument("--json", help="also write the figures to this JSON file")
     p.set_defaults(func=run_bench)

@@ -12,6 +12,7 @@ import os
 from dataclasses import dataclass
 
 from .envs import ACTION_REPEAT
+from .utils import PRECISIONS
 
 
 @dataclass
@@ -122,8 +123,8 @@ def make_config(budget: str | None = None, **overrides) -> Config:
     for name in ("steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity"):
         if getattr(cfg, name) <= 0:
             raise ValueError(f"{name} must be a positive number, got {getattr(cfg, name)}")
-    if cfg.precision not in ("auto", "fp32", "bf16"):
-        raise ValueError(f"unknown precision {cfg.precision!r}; valid: auto, fp32, bf16")
+    if cfg.precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {cfg.precision!r}; valid: {', '.join(PRECISIONS)}")
     if cfg.init_steps < 0:
         raise ValueError(f"init_steps must be >= 0, got {cfg.init_steps}")
     if not cfg.out:
