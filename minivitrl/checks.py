@@ -776,7 +776,7 @@ def check_sac_target(fn) -> None:
     not_done[::4] = 0.0
     lib = copy.deepcopy(agent)
     torch.manual_seed(3)
-    _, info = lib.update_critic(obs, action, reward, next_obs, not_done)
+    *_, info = lib.update_critic(obs, action, reward, next_obs, not_done)
     torch.manual_seed(3)
     with torch.no_grad():
         next_action, next_log_prob = agent.actor(agent.encoder(next_obs))

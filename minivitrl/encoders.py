@@ -1,7 +1,11 @@
 """Image encoders: observation stack -> 128-d feature shared by actor and critic (lesson 03).
 
-Every encoder maps uint8 (B, 9, 84, 84) to float (B, feature_dim) and exposes
-`feature_dim`; that is all the SAC agent needs, so the ViT (lesson 06) plugs in unchanged.
+Every encoder maps uint8 (B, 9, 84, 84) to float (B, feature_dim) in two steps the SAC
+agent can call apart: `forward_trunk` (convolutions, or the ViT's tokens, flattened) and
+`project` (Linear -> LayerNorm -> tanh to `feature_dim`). The critic trains both; the
+actor reads the trunk detached through a projection of its own (`new_projection`), as in
+SAC-AE, RAD, CURL and DrQ-v2, so only the trunk is shared. The ViT (lesson 06) plugs in
+unchanged.
 """
 from __future__ import annotations
 
@@ -11,12 +15,46 @@ from torch import nn
 from .utils import orthogonal_init
 
 
-class CNNEncoder(nn.Module):
+def to_unit_float(obs: torch.Tensor) -> torch.Tensor:
+    """uint8 pixels -> [0, 1], made directly in bf16 when bf16 autocast is on (lesson 09).
+
+    Autocast would round an fp32 copy to bf16 at the first layer anyway; converting once
+    skips a full-size fp32 tensor and its division (about 7 % of a RAD update here).
+    """
+    kind = obs.device.type
+    on = kind in ("cpu", "cuda") and torch.is_autocast_enabled(kind)  # not on "meta" tensors
+    dtype = torch.get_autocast_dtype(kind) if on else torch.float32
+    return obs.to(dtype).div_(255.0)
+
+
+def projection(in_dim: int, feature_dim: int) -> nn.Sequential:
+    """Linear -> LayerNorm -> tanh: the LayerNorm + tanh bound the feature scale, which keeps
+    the critic's inputs sane while the encoder is trained by the critic's loss (SAC-AE, sec. 6)."""
+    head = nn.Sequential(nn.Linear(in_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+    head.apply(orthogonal_init)
+    return head
+
+
+class Encoder(nn.Module):
+    """What CNN and ViT share: `fc` + `ln` on top of a `forward_trunk` of `trunk_dim` values."""
+
+    def project(self, trunk: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.ln(self.fc(trunk)))
+
+    def new_projection(self) -> nn.Module:
+        """A fresh Linear -> LayerNorm -> tanh on this trunk: the actor's own (RAD, DrQ-v2)."""
+        return projection(self.trunk_dim, self.feature_dim)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.project(self.forward_trunk(obs))
+
+
+class CNNEncoder(Encoder):
     """The SAC-AE / RAD encoder: 4 conv 3x3 with 32 filters (stride 2, 1, 1, 1).
 
     84x84 -> 41 -> 39 -> 37 -> 35, flattened (39 200) -> Linear -> LayerNorm -> tanh.
-    The LayerNorm + tanh bound the feature scale, which keeps the critic's inputs sane while
-    the encoder is trained by the critic's loss only (SAC-AE, sec. 6).
+    Under bf16 the convolutions run in channels-last layout, which oneDNN prefers (~10 %
+    faster here, lesson 09); in fp32 it was slower, so fp32 keeps the default layout.
     """
 
     def __init__(self, in_channels: int = 9, image_size: int = 84, feature_dim: int = 128,
@@ -26,20 +64,20 @@ class CNNEncoder(nn.Module):
         convs += [nn.Conv2d(filters, filters, 3, stride=1) for _ in range(layers - 1)]
         self.convs = nn.ModuleList(convs)
         side = (image_size - 3) // 2 + 1 - 2 * (layers - 1)
-        self.fc = nn.Linear(filters * side * side, feature_dim)
+        self.trunk_dim = filters * side * side
+        self.fc = nn.Linear(self.trunk_dim, feature_dim)
         self.ln = nn.LayerNorm(feature_dim)
         self.feature_dim = feature_dim
         self.prefers_bf16 = True  # conv forward+backward ~2x faster under bf16 autocast (bench)
         self.apply(orthogonal_init)
 
-    def forward_conv(self, obs: torch.Tensor) -> torch.Tensor:
-        x = obs.float() / 255.0
+    def forward_trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        x = to_unit_float(obs)
+        if x.dtype == torch.bfloat16:
+            x = x.contiguous(memory_format=torch.channels_last)
         for conv in self.convs:
             x = torch.relu(conv(x))
         return x.flatten(1)
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.ln(self.fc(self.forward_conv(obs))))
 
 
 class IdentityEncoder(nn.Module):
@@ -47,7 +85,16 @@ class IdentityEncoder(nn.Module):
 
     def __init__(self, state_dim: int):
         super().__init__()
-        self.feature_dim = state_dim
+        self.feature_dim = self.trunk_dim = state_dim
+
+    def forward_trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs.float()
+
+    def project(self, trunk: torch.Tensor) -> torch.Tensor:
+        return trunk
+
+    def new_projection(self) -> nn.Module:
+        return nn.Identity()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return obs.float()

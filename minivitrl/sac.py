@@ -1,14 +1,18 @@
 """Soft Actor-Critic on top of any encoder (lessons 04-05).
 
-One update, in the order of SAC-AE/RAD (Haarnoja et al. 2018; Yarats et al. 2019):
+One update, in the order of SAC-AE/RAD (Haarnoja et al. 2018; Yarats et al. 2019). The
+encoder is a shared trunk t(s) (convolutions or ViT tokens) and a projection; the critic
+has the encoder's own projection f(s) = P(t(s)), the actor a projection of its own,
+g(s) = P_pi(t(s)), on the trunk *detached*:
   critic   y = r + gamma * not_done * (min_i Q'_i(f'(s'), a') - alpha * log pi(a'|s')),
-           a' ~ pi(f(s')); loss = sum_i (Q_i(f(s), a) - y)^2      -> trains critic + encoder
-  actor    every 2 steps: loss = alpha * log pi(a|s) - min_i Q_i(f(s), a), a ~ pi,
-           on *detached* features: the actor's gradient never reaches the encoder
+           a' ~ pi(g(s')); loss = sum_i (Q_i(f(s), a) - y)^2   -> trains critic + encoder
+  actor    every 2 steps: loss = alpha * log pi(a|s) - min_i Q_i(f(s), a), a ~ pi(g(s)):
+           the actor's gradient trains P_pi and the policy, never the trunk
   alpha    loss = -alpha * (log pi + target_entropy), target_entropy = -|A|
   targets  every 2 steps: Q' <- EMA(Q, 0.01), f' <- EMA(f, 0.05)
   auxiliary (if any): its own loss and optimiser on encoder + head (lesson 07).
-The encoder f is whatever `make_agent` plugs in; this file never looks inside it.
+The encoder is whatever `make_agent` plugs in; this file only calls its `forward_trunk`,
+`project` and `new_projection`.
 """
 from __future__ import annotations
 
@@ -81,6 +85,9 @@ class SACAgent(nn.Module):
         self.encoder_target = copy.deepcopy(encoder).requires_grad_(False)
         d = encoder.feature_dim
         self.actor = Actor(d, action_dim, cfg.hidden_dim, cfg.log_std_min, cfg.log_std_max)
+        # The actor's own Linear + LayerNorm on the shared trunk (RAD's actor encoder shares
+        # only the convolutions with the critic's): the policy gets features it can shape.
+        self.actor_projection = encoder.new_projection()
         self.critic = Critic(d, action_dim, cfg.hidden_dim)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_temperature)))
@@ -92,7 +99,7 @@ class SACAgent(nn.Module):
                                       getattr(encoder, "prefers_bf16", False)) == "bf16"
         # The encoder learns from the critic (and the auxiliary loss); never from the actor.
         self.critic_opt = adam([*self.critic.parameters(), *self.encoder.parameters()], cfg.lr)
-        self.actor_opt = adam(self.actor.parameters(), cfg.lr)
+        self.actor_opt = adam([*self.actor.parameters(), *self.actor_projection.parameters()], cfg.lr)
         self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
         self.aux_opt = None
         if aux is not None:
@@ -113,9 +120,21 @@ class SACAgent(nn.Module):
         heads, losses and optimiser steps stay in fp32."""
         return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.bf16)
 
-    def encode(self, encoder: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    def trunk(self, encoder: nn.Module, obs: torch.Tensor) -> torch.Tensor:
         with self.autocast():
-            return encoder(obs).float()
+            return encoder.forward_trunk(obs)
+
+    def project(self, projection, trunk: torch.Tensor) -> torch.Tensor:
+        with self.autocast():
+            return projection(trunk).float()
+
+    def encode(self, encoder: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+        """The critic-side feature f(s) (or f'(s) with the momentum encoder)."""
+        return self.project(encoder.project, self.trunk(encoder, obs))
+
+    def policy(self, trunk: torch.Tensor, deterministic: bool = False):
+        """pi(. | g(s)) from the trunk: the actor's own projection, then the Gaussian head."""
+        return self.actor(self.project(self.actor_projection, trunk), deterministic=deterministic)
 
     def crop(self, obs: torch.Tensor) -> torch.Tensor:
         return random_crop(obs, self.cfg.crop_size) if self.pixels else obs
@@ -126,26 +145,28 @@ class SACAgent(nn.Module):
         obs = torch.as_tensor(obs, device=self.device).unsqueeze(0)
         if self.pixels:
             obs = center_crop(obs, self.cfg.crop_size)
-        action, _ = self.actor(self.encode(self.encoder, obs), deterministic=deterministic)
+        action, _ = self.policy(self.trunk(self.encoder, obs), deterministic=deterministic)
         return action[0].cpu().numpy()
 
     def update_critic(self, obs, action, reward, next_obs, not_done):
         with torch.no_grad():
-            next_action, next_log_prob = self.actor(self.encode(self.encoder, next_obs))
+            next_action, next_log_prob = self.policy(self.trunk(self.encoder, next_obs))
             tq1, tq2 = self.critic_target(self.encode(self.encoder_target, next_obs), next_action)
             target_v = torch.min(tq1, tq2) - self.alpha.detach() * next_log_prob
             target_q = reward + not_done * self.cfg.discount * target_v
-        h = self.encode(self.encoder, obs)
+        trunk = self.trunk(self.encoder, obs)
+        h = self.project(self.encoder.project, trunk)
         q1, q2 = self.critic(h, action)
         loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
-        return h.detach(), {"critic_loss": loss.item(), "q": q1.mean().item()}
+        return trunk.detach(), h.detach(), {"critic_loss": loss.item(), "q": q1.mean().item()}
 
-    def update_actor_and_alpha(self, h: torch.Tensor) -> dict:
-        """`h` is detached, so this step leaves the encoder's weights untouched."""
-        action, log_prob = self.actor(h)
+    def update_actor_and_alpha(self, trunk: torch.Tensor, h: torch.Tensor) -> dict:
+        """`trunk` and the critic's features `h` are detached: this step leaves the encoder's
+        weights untouched."""
+        action, log_prob = self.policy(trunk)
         self.critic.requires_grad_(False)  # dQ/da is needed, dQ/dweights is not: skip them
         try:
             q1, q2 = self.critic(h, action)
@@ -179,11 +200,12 @@ class SACAgent(nn.Module):
     def update(self, batch, step: int) -> dict:
         """One full agent update on a replay batch; returns scalar metrics."""
         obs, next_obs = self.crop(batch.obs), self.crop(batch.next_obs)
-        # The actor's features come from the critic's encoder pass, detached: this saves
-        # one encoder forward per update (the encoder moved one Adam step since, as in DrQ).
-        h, metrics = self.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
+        # The actor reuses the critic pass's trunk and features, detached: this saves one
+        # encoder forward per update (the encoder moved one Adam step since, as in DrQ).
+        trunk, h, metrics = self.update_critic(obs, batch.action, batch.reward, next_obs,
+                                               batch.not_done)
         if step % self.cfg.actor_update_every == 0:
-            metrics.update(self.update_actor_and_alpha(h))
+            metrics.update(self.update_actor_and_alpha(trunk, h))
         if step % self.cfg.target_update_every == 0:
             self.update_targets()
         if self.aux is not None:

@@ -18,6 +18,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .encoders import Encoder, to_unit_float
 from .utils import orthogonal_init
 
 
@@ -106,7 +107,7 @@ class Block(nn.Module):
         return x + self.mlp(self.norm2(x))
 
 
-class ViTEncoder(nn.Module):
+class ViTEncoder(Encoder):
     """The paper's ViT: uint8 (B, C, 84, 84) -> (B, feature_dim), like `CNNEncoder`.
 
     The pre-norm blocks leave the residual stream unnormalised, so a final LayerNorm closes
@@ -128,7 +129,8 @@ class ViTEncoder(nn.Module):
         self.mask_token = nn.Parameter(torch.randn(dim) * 0.02)  # Data2Vec's mask vector
         self.blocks = nn.ModuleList([Block(dim, heads, mlp_dim) for _ in range(depth)])
         self.norm = nn.LayerNorm(dim)
-        self.fc = nn.Linear(self.num_patches * dim, feature_dim)
+        self.trunk_dim = self.num_patches * dim
+        self.fc = nn.Linear(self.trunk_dim, feature_dim)
         self.ln = nn.LayerNorm(feature_dim)
         self.feature_dim = feature_dim
         self.apply(orthogonal_init)
@@ -142,7 +144,7 @@ class ViTEncoder(nn.Module):
         mask vector replaces a patch embedding before its positional embedding is added, so a
         masked token still says where it is (Data2Vec). Use one or the other.
         """
-        x = patchify(obs.float() / 255.0, self.patch_size)
+        x = patchify(to_unit_float(obs), self.patch_size)
         pos = self.pos_embed.expand(len(x), -1, -1)
         if ids_keep is not None:
             x, pos = (t.gather(1, ids_keep.unsqueeze(-1).expand(-1, -1, t.shape[-1])) for t in (x, pos))
@@ -156,6 +158,5 @@ class ViTEncoder(nn.Module):
             layers.append(x)
         return self.norm(x), layers
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        tokens, _ = self.forward_tokens(obs)
-        return torch.tanh(self.ln(self.fc(tokens.flatten(1))))
+    def forward_trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.forward_tokens(obs)[0].flatten(1)

@@ -163,7 +163,9 @@ def library_sac_target(reward, not_done, next_q1, next_q2, next_log_prob, alpha,
     agent = SimpleNamespace(
         actor=lambda h: (torch.zeros_like(reward), next_log_prob),
         critic_target=lambda h, a: (next_q1, next_q2), critic=lambda h, a: (q, q),
-        encode=lambda encoder, obs: obs, encoder=None, encoder_target=None,
+        encode=lambda encoder, obs: obs, trunk=lambda encoder, obs: obs,
+        project=lambda projection, trunk: projection(trunk), policy=lambda t: (torch.zeros_like(reward), next_log_prob),
+        encoder=SimpleNamespace(project=lambda t: t), encoder_target=None,
         alpha=torch.as_tensor(alpha), cfg=SimpleNamespace(discount=discount),
         critic_opt=SimpleNamespace(zero_grad=lambda **kw: None, step=lambda: None))
 

@@ -31,7 +31,7 @@ def test_bf16_critic_loss_and_encoder_gradients_match_fp32():
     losses, grads = {}, {}
     for p, agent in agents.items():
         torch.manual_seed(2)  # same policy noise for the target action
-        _, metrics = agent.update_critic(*batch)
+        *_, metrics = agent.update_critic(*batch)
         losses[p] = metrics["critic_loss"]
         grads[p] = torch.cat([q.grad.flatten() for q in agent.encoder.parameters()])
     assert abs(losses["bf16"] - losses["fp32"]) <= 0.05 * abs(losses["fp32"]) + 1e-4

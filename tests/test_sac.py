@@ -62,7 +62,7 @@ def test_critic_gradients_reach_the_encoder(precision):
     obs, next_obs = cropped(agent, batch)
     enc, enc_t, actor = snapshot(agent.encoder), snapshot(agent.encoder_target), snapshot(agent.actor)
     crit = snapshot(agent.critic)
-    h, info = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
+    _, h, info = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
     assert not h.requires_grad and h.shape == (B, 32)
     assert math.isfinite(info["critic_loss"]) and info["critic_loss"] > 0
     for name, p in agent.encoder.named_parameters():
@@ -79,14 +79,16 @@ def test_actor_update_leaves_the_encoder_unchanged(precision):
     agent = small_agent(precision=precision)
     batch = make_batch()
     obs, next_obs = cropped(agent, batch)
-    h, _ = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
+    trunk, h, _ = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
     agent.encoder.zero_grad(set_to_none=True)
     enc, actor, crit = snapshot(agent.encoder), snapshot(agent.actor), snapshot(agent.critic)
     alpha = agent.alpha.item()
-    info = agent.update_actor_and_alpha(h)
+    proj = snapshot(agent.actor_projection)
+    info = agent.update_actor_and_alpha(trunk, h)
     assert same(agent.encoder, enc)
     assert all(p.grad is None for p in agent.encoder.parameters())  # no gradient got there
     assert all_changed(agent.actor, actor)
+    assert all_changed(agent.actor_projection, proj)  # the actor shapes its own features
     assert same(agent.critic, crit)  # the actor's loss steps only the actor
     assert agent.alpha.item() != alpha
     assert {"actor_loss", "alpha_loss", "entropy"} <= set(info)
@@ -111,7 +113,9 @@ def test_optimizers_own_the_right_parameters():
     assert enc <= ids(agent.critic_opt)
     assert {id(p) for p in agent.critic.parameters()} <= ids(agent.critic_opt)
     assert not enc & ids(agent.actor_opt)
-    assert ids(agent.actor_opt) == {id(p) for p in agent.actor.parameters()}
+    assert ids(agent.actor_opt) == {id(p) for p in [*agent.actor.parameters(),
+                                                    *agent.actor_projection.parameters()]}
+    assert not {id(p) for p in agent.actor_projection.parameters()} & ids(agent.critic_opt)
     assert ids(agent.alpha_opt) == {id(agent.log_alpha)}
     g = agent.alpha_opt.param_groups[0]
     assert g["lr"] == 1e-4 and g["betas"] == (0.5, 0.999)
@@ -186,10 +190,10 @@ def test_temperature_moves_towards_the_target_entropy(monkeypatch, log_prob, dir
     """target entropy = -|A| = -2. Entropy (-log pi) below it -> alpha up, above -> down."""
     agent = small_agent()
     _fixed_log_prob_actor(agent, monkeypatch, log_prob)
-    h = torch.randn(B, 32)
+    trunk, h = torch.randn(B, agent.encoder.trunk_dim), torch.randn(B, 32)
     alphas = [agent.alpha.item()]
     for _ in range(3):
-        info = agent.update_actor_and_alpha(h)
+        info = agent.update_actor_and_alpha(trunk, h)
         alphas.append(agent.alpha.item())
     assert info["entropy"] == pytest.approx(-log_prob)
     steps = np.diff(alphas)
@@ -209,10 +213,10 @@ def test_temperature_with_a_tiny_real_actor(raw_log_std, direction):
         last.weight.zero_()
         last.bias.copy_(torch.tensor([0.0, raw_log_std]))
     agent.actor_opt = torch.optim.SGD(agent.actor.parameters(), lr=0.0)  # keep the policy fixed
-    h = torch.randn(256, 32)
+    trunk, h = torch.randn(256, agent.encoder.trunk_dim), torch.randn(256, 32)
     alphas = [agent.alpha.item()]
     for _ in range(3):
-        info = agent.update_actor_and_alpha(h)
+        info = agent.update_actor_and_alpha(trunk, h)
         alphas.append(agent.alpha.item())
     assert (info["entropy"] < -1) == (direction > 0)
     assert np.all(np.sign(np.diff(alphas)) == direction), alphas
@@ -224,10 +228,11 @@ def test_critic_loss_falls_on_a_fixed_batch():
     agent = small_agent()
     batch = make_batch(b=16)
     obs, next_obs = cropped(agent, batch)
-    losses = [agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)[1]["critic_loss"]
-              for _ in range(40)]
+    losses = [agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)[2]["critic_loss"]
+              for _ in range(80)]
     assert all(math.isfinite(x) for x in losses)
-    assert np.mean(losses[-5:]) < 0.2 * np.mean(losses[:5]), losses
+    # The target moves a little (a' is sampled afresh each call): ~0.10-0.15 over seeds.
+    assert np.mean(losses[-10:]) < 0.25 * np.mean(losses[:5]), losses
 
 
 def test_critic_target_is_clipped_double_q_and_stops_at_termination(monkeypatch):
@@ -240,7 +245,7 @@ def test_critic_target_is_clipped_double_q_and_stops_at_termination(monkeypatch)
         batch = make_batch(not_done=nd)
         obs, next_obs = cropped(agent, batch)
         with torch.no_grad():
-            a2, logp2 = agent.actor(agent.encoder(next_obs))
+            a2, logp2 = agent.actor(agent.actor_projection(agent.encoder.forward_trunk(next_obs)))
             tq1, tq2 = agent.critic_target(agent.encoder_target(next_obs), a2)
             assert not torch.allclose(tq1, tq2)
             y = batch.reward + nd * 0.99 * (torch.min(tq1, tq2) - agent.alpha * logp2)
@@ -248,7 +253,7 @@ def test_critic_target_is_clipped_double_q_and_stops_at_termination(monkeypatch)
                 assert torch.equal(y, batch.reward)
             q1, q2 = agent.critic(agent.encoder(obs), batch.action)
             expected = ((q1 - y) ** 2).mean() + ((q2 - y) ** 2).mean()
-        _, info = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
+        *_, info = agent.update_critic(obs, batch.action, batch.reward, next_obs, batch.not_done)
         assert info["critic_loss"] == pytest.approx(expected.item(), rel=1e-5)
         assert info["q"] == pytest.approx(q1.mean().item(), rel=1e-5, abs=1e-7)
 
@@ -307,7 +312,7 @@ def test_act_centre_crops_and_returns_a_numpy_action(precision):
     with torch.no_grad():
         x = center_crop(obs, CROP)[None]
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
-            h = agent.encoder(x).float()
+            h = agent.actor_projection(agent.encoder.forward_trunk(x)).float()
         expected, _ = agent.actor(h, deterministic=True)
     np.testing.assert_allclose(a, expected[0].numpy(), rtol=1e-6)
     np.testing.assert_array_equal(a, agent.act(obs, deterministic=True))
