@@ -85,7 +85,13 @@ class Attention(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, n, d = x.shape
         q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, d_head)
+        if x.device.type == "cpu":
+            # SDPA's bf16 backward on this CPU took ~8x the fp32 one (torch.profiler, lesson
+            # 09), so the attention core stays fp32 there; the Linears around it take bf16.
+            with torch.autocast("cpu", enabled=False):
+                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float())
+        else:
+            out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, d_head)
         return self.proj(out.transpose(1, 2).reshape(b, n, d))
 
 
@@ -133,6 +139,9 @@ class ViTEncoder(Encoder):
         self.fc = nn.Linear(self.trunk_dim, feature_dim)
         self.ln = nn.LayerNorm(feature_dim)
         self.feature_dim = feature_dim
+        # Under bf16 autocast the Linears run ~2x faster here; with the attention core kept
+        # in fp32 on the CPU (Attention.forward) a full update is ~1.4x faster (bench).
+        self.prefers_bf16 = True
         self.apply(orthogonal_init)
 
     def forward_tokens(self, obs: torch.Tensor, ids_keep: torch.Tensor | None = None,

@@ -1,6 +1,7 @@
 """bf16 autocast must not change what is learned: same batch, same weights -> close loss and
 gradients (issue 4). Uses precision='bf16' explicitly, so it runs on any CPU (emulated where
 bf16 is not native: slower, same numerics)."""
+import pytest
 import torch
 import torch.nn.functional as F
 
@@ -25,15 +26,17 @@ def _batch(b=16):
     return obs, action, reward, next_obs, torch.ones(b, 1)
 
 
-def test_bf16_critic_loss_and_encoder_gradients_match_fp32():
-    agents, batch = _agents(), _batch()
+@pytest.mark.parametrize("method", ["rad", "vit"])
+def test_bf16_critic_loss_and_encoder_gradients_match_fp32(method):
+    agents, batch = _agents(method), _batch()
     assert agents["bf16"].bf16 and not agents["fp32"].bf16
     losses, grads = {}, {}
     for p, agent in agents.items():
         torch.manual_seed(2)  # same policy noise for the target action
         *_, metrics = agent.update_critic(*batch)
         losses[p] = metrics["critic_loss"]
-        grads[p] = torch.cat([q.grad.flatten() for q in agent.encoder.parameters()])
+        grads[p] = torch.cat([q.grad.flatten() for q in agent.encoder.parameters()
+                              if q.grad is not None])  # the ViT's mask vector: aux tasks only
     assert abs(losses["bf16"] - losses["fp32"]) <= 0.05 * abs(losses["fp32"]) + 1e-4
     cos = F.cosine_similarity(grads["bf16"], grads["fp32"], dim=0).item()
     assert cos > 0.98, f"encoder gradients diverge under bf16 (cosine {cos:.4f})"
@@ -41,8 +44,9 @@ def test_bf16_critic_loss_and_encoder_gradients_match_fp32():
     assert 0.9 < ratio < 1.1
 
 
-def test_bf16_features_are_close_and_returned_as_fp32():
-    agents, (obs, *_) = _agents(), _batch()
+@pytest.mark.parametrize("method", ["rad", "vit"])
+def test_bf16_features_are_close_and_returned_as_fp32(method):
+    agents, (obs, *_) = _agents(method), _batch()
     h32 = agents["fp32"].encode(agents["fp32"].encoder, obs)
     h16 = agents["bf16"].encode(agents["bf16"].encoder, obs)
     assert h16.dtype == torch.float32
@@ -54,6 +58,19 @@ def test_auto_precision_picks_bf16_only_where_it_pays():
     cpu = torch.device("cpu")
     assert resolve_precision("fp32", cpu, True) == "fp32"
     assert resolve_precision("bf16", cpu, False) == "bf16"
-    assert resolve_precision("auto", cpu, False) == "fp32"  # e.g. the ViT: slower in bf16 here
+    assert resolve_precision("auto", cpu, False) == "fp32"  # e.g. sac-state's small MLPs
     native = mv.utils.bf16_supported(cpu)
     assert resolve_precision("auto", cpu, True) == ("bf16" if native else "fp32")
+
+
+@pytest.mark.parametrize("method", ["vit-mae", "vit-data2vec", "vit-contrastive"])
+def test_bf16_auxiliary_loss_and_gradients_match_fp32(method):
+    agents, (obs, *_) = _agents(method), _batch()
+    losses, grads = {}, {}
+    for p, agent in agents.items():
+        torch.manual_seed(3)  # same masks and second crops
+        losses[p] = agent.update_aux(agent.crop(obs), obs)["aux_loss"]
+        grads[p] = torch.cat([q.grad.flatten() for q in agent.encoder.parameters() if q.grad is not None])
+    assert abs(losses["bf16"] - losses["fp32"]) <= 0.05 * abs(losses["fp32"]) + 1e-3, losses
+    cos = F.cosine_similarity(grads["bf16"], grads["fp32"], dim=0).item()
+    assert cos > 0.98, f"{method}: encoder gradients diverge under bf16 (cosine {cos:.4f})"
