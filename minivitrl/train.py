@@ -1,7 +1,9 @@
 """The training loop: act, store, update, evaluate, checkpoint (lesson 05).
 
-A run folder holds `config.json`, `metrics.csv` (one `train` row per episode, one `eval`
-row per evaluation; `step` = agent steps, `frame` = env frames = step x action repeat) and
+A run folder holds `config.json`, `machine.jsonl` (per start: the machine, torch threads,
+and the device and precision that `auto` resolved to), `metrics.csv` (one `train` row per
+episode, one `eval` row per evaluation; `step` = agent steps, `frame` = env frames =
+step x action repeat) and
 `checkpoint.pt`, written after each evaluation at an episode boundary, so that `resume`
 restarts exactly there: same weights, optimiser moments, replay contents, RNG states and
 log length. A resumed run is the run that was never interrupted.
@@ -19,6 +21,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from .bench import machine_info
 from .config import Config, make_config
 from .envs import check_task, make_env
 from .methods import check_method, make_agent, uses_pixels
@@ -126,6 +129,9 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         set_rng_states(ckpt["rng"])
         step, episode, next_eval, elapsed = ckpt["step"], ckpt["episode"], ckpt["next_eval"], ckpt["elapsed"]
     log = _Log(run_dir / "metrics.csv", None if ckpt is None else ckpt["log_offset"])
+    with open(run_dir / "machine.jsonl", "a") as f:
+        f.write(json.dumps({"from_step": step, "device": str(agent.device),
+                            "precision": "bf16" if agent.bf16 else "fp32", **machine_info()}) + "\n")
 
     def checkpoint():
         _save_checkpoint(ckpt_path, {

@@ -9,6 +9,7 @@ at steps 0, 125 and 250.
 import csv
 import hashlib
 import importlib
+import json
 import math
 import shutil
 
@@ -110,10 +111,9 @@ def runs(tmp_path_factory):
 # --- one smoke run, end to end -----------------------------------------------------------
 
 def test_run_folder_holds_config_metrics_and_checkpoint(runs):
-    import json
-
     run_dir = runs["dir_a"]
-    assert {p.name for p in run_dir.iterdir()} == {"config.json", "metrics.csv", "checkpoint.pt"}
+    assert {p.name for p in run_dir.iterdir()} == {"config.json", "machine.jsonl", "metrics.csv",
+                                                   "checkpoint.pt"}
     config = json.loads((run_dir / "config.json").read_text())
     assert config == runs["cfg_a"].to_dict()
     assert config["budget"] == "smoke" and config["steps"] == 250 and config["batch_size"] == 16
@@ -182,6 +182,14 @@ def test_resume_continues_from_the_checkpoint_step(runs):
     assert runs["rec_b2"].steps == list(range(126, 251))
     assert runs["ckpt_step_b2"] == 125  # the second crash came before the next checkpoint
     assert runs["rec_b3"].steps == list(range(126, 251))
+
+
+def test_each_start_records_its_machine_and_resolved_precision(runs):
+    lines = [json.loads(x) for x in (runs["dir_b"] / "machine.jsonl").read_text().splitlines()]
+    assert [x["from_step"] for x in lines] == [0, 125, 125]  # the start and two resumes
+    for x in lines:
+        assert x["device"] == "cpu" and x["precision"] in ("fp32", "bf16")
+        assert x["torch_threads"] >= 1 and x["torch"] == torch.__version__
 
 
 def test_resumed_updates_are_bit_for_bit_the_uninterrupted_ones(runs):
