@@ -100,7 +100,8 @@ def test_cli_train_writes_a_run(cli_run):
     assert p.returncode == 0, p.stderr
     assert "run written to run" in p.stdout
     run = cwd / "run"
-    assert {x.name for x in run.iterdir()} == {"config.json", "metrics.csv", "checkpoint.pt"}
+    assert {x.name for x in run.iterdir()} == {"config.json", "machine.jsonl", "metrics.csv",
+                                               "checkpoint.pt"}
     with open(run / "metrics.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     assert [(r["kind"], r["step"], r["frame"]) for r in rows] == [("eval", "0", "0"), ("eval", "10", "80")]
