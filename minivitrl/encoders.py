@@ -80,8 +80,8 @@ class CNNEncoder(Encoder):
         return x.flatten(1)
 
 
-class IdentityEncoder(nn.Module):
-    """For `sac-state`: the proprioceptive state vector already is the feature."""
+class IdentityEncoder(Encoder):
+    """For `sac-state`: the proprioceptive state vector already is the feature (no projection)."""
 
     def __init__(self, state_dim: int):
         super().__init__()
@@ -95,6 +95,3 @@ class IdentityEncoder(nn.Module):
 
     def new_projection(self) -> nn.Module:
         return nn.Identity()
-
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return obs.float()
