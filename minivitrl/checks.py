@@ -853,8 +853,8 @@ def check_patchify(fn) -> None:
 
 def check_random_masking(fn) -> None:
     """fn(batch_size, num_tokens, ratio) -> (ids_keep, mask, ids_restore): per sample an
-    independent, uniformly random set of exactly round(ratio * N) masked tokens, drawn from
-    torch's generator; ids_keep (B, N - round(ratio * N)) the visible tokens, mask (B, N) bool
+    independent, uniformly random set of exactly N_keep = int(N * (1 - ratio)) visible tokens
+    (MAE's count), drawn from torch's generator; ids_keep (B, N_keep) the visible tokens, mask (B, N) bool
     (True = masked), ids_restore (B, N) the permutation that puts [visible, masked] back in
     place. No Python loop.
 
@@ -864,9 +864,10 @@ def check_random_masking(fn) -> None:
     chk = _Checker(fn, "random masking")
     chk.no_loops("mask the whole batch at once (argsort of a (batch_size, num_tokens) noise "
                  "tensor), no per-sample loop")
-    for b, n, ratio in ((256, 49, 0.75), (256, 49, 0.4), (64, 49, 0.0), (128, 16, 0.9), (1, 49, 0.75),
+    for b, n, ratio in ((256, 49, 0.75), (256, 49, 0.4), (64, 49, 0.5), (64, 49, 0.6), (64, 49, 0.0),
+                        (128, 16, 0.9), (1, 49, 0.75),
                         (4096, 49, 0.75)):
-        case, m = f"batch_size={b}, num_tokens={n}, ratio={ratio}", round(ratio * n)
+        case, m = f"batch_size={b}, num_tokens={n}, ratio={ratio}", n - int(n * (1 - ratio) + 1e-9)
         torch.manual_seed(SEED)
         ran, got = chk.call(case, b, n, ratio)
         if not ran:
@@ -883,12 +884,13 @@ def check_random_masking(fn) -> None:
             hint = ""
             if counts.min() != counts.max():
                 hint = (" (the count varies across samples, as with a coin flip per token: sort noise and "
-                        "mask the last round(ratio * N) tokens of each permutation)")
+                        "keep the first int(N * (1 - ratio)) tokens of each permutation)")
             elif counts[0] == n - m:
                 hint = " (the mask is inverted: True means masked)"
-            elif counts[0] == int(ratio * n):
-                hint = f" (int({ratio} * {n}) = {int(ratio * n)}: use round)"
-            chk.fail(f"{case}: every sample should have exactly round({ratio} * {n}) = {m} masked tokens, "
+            elif counts[0] in (round(ratio * n), int(ratio * n)):
+                hint = (f" (count the kept tokens as MAE does, num_keep = int({n} * (1 - {ratio})) = {n - m}, "
+                        f"and mask the rest)")
+            chk.fail(f"{case}: every sample should have exactly {n} - int({n} * (1 - {ratio})) = {m} masked tokens, "
                      f"got {int(counts.min())}..{int(counts.max())}{hint}")
             continue
         if ids_keep.shape != (b, n - m) or ids_restore.shape != (b, n):

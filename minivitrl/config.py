@@ -1,6 +1,6 @@
 """Every hyperparameter of a run in one typed dataclass, plus named budgets (lesson 05).
 
-Defaults are the paper's Table II (see shared/paper/NOTES.md). Budgets only change how
+Defaults are the paper's Table II (see docs/paper-notes.md; "NOTES n" below is its decision n). Budgets only change how
 long a run is and how big its batches are; a field given explicitly always wins.
 Unit: `steps`, `init_steps` and `eval_every` count *agent steps* (policy decisions);
 one agent step = `action_repeat` env frames.

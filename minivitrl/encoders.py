@@ -2,7 +2,7 @@
 
 Every encoder maps uint8 (B, 9, 84, 84) to float (B, feature_dim) in two steps the SAC
 agent can call apart: `forward_trunk` (convolutions, or the ViT's tokens, flattened) and
-`project` (Linear -> LayerNorm -> tanh to `feature_dim`). The critic trains both; the
+`project` (Linear -> LayerNorm to `feature_dim`). The critic trains both; the
 actor reads the trunk detached through a projection of its own (`new_projection`), as in
 SAC-AE, RAD, CURL and DrQ-v2, so only the trunk is shared. The ViT (lesson 06) plugs in
 unchanged.
@@ -28,9 +28,10 @@ def to_unit_float(obs: torch.Tensor) -> torch.Tensor:
 
 
 def projection(in_dim: int, feature_dim: int) -> nn.Sequential:
-    """Linear -> LayerNorm -> tanh: the LayerNorm + tanh bound the feature scale, which keeps
-    the critic's inputs sane while the encoder is trained by the critic's loss (SAC-AE, sec. 6)."""
-    head = nn.Sequential(nn.Linear(in_dim, feature_dim), nn.LayerNorm(feature_dim), nn.Tanh())
+    """Linear -> LayerNorm: the LayerNorm fixes the feature scale, which keeps the critic's
+    inputs sane while the encoder is trained by the critic's loss (SAC-AE, sec. 6). RAD and
+    CURL feed the LayerNorm output on as it is; SAC-AE adds a tanh (docs/paper-notes.md, 8)."""
+    head = nn.Sequential(nn.Linear(in_dim, feature_dim), nn.LayerNorm(feature_dim))
     head.apply(orthogonal_init)
     return head
 
@@ -39,10 +40,10 @@ class Encoder(nn.Module):
     """What CNN and ViT share: `fc` + `ln` on top of a `forward_trunk` of `trunk_dim` values."""
 
     def project(self, trunk: torch.Tensor) -> torch.Tensor:
-        return torch.tanh(self.ln(self.fc(trunk)))
+        return self.ln(self.fc(trunk))
 
     def new_projection(self) -> nn.Module:
-        """A fresh Linear -> LayerNorm -> tanh on this trunk: the actor's own (RAD, DrQ-v2)."""
+        """A fresh Linear -> LayerNorm on this trunk: the actor's own (RAD, DrQ-v2)."""
         return projection(self.trunk_dim, self.feature_dim)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -52,7 +53,7 @@ class Encoder(nn.Module):
 class CNNEncoder(Encoder):
     """The SAC-AE / RAD encoder: 4 conv 3x3 with 32 filters (stride 2, 1, 1, 1).
 
-    84x84 -> 41 -> 39 -> 37 -> 35, flattened (39 200) -> Linear -> LayerNorm -> tanh.
+    84x84 -> 41 -> 39 -> 37 -> 35, flattened (39 200) -> Linear -> LayerNorm.
     Under bf16 the convolutions run in channels-last layout, which oneDNN prefers (~10 %
     faster here, lesson 09); in fp32 it was slower, so fp32 keeps the default layout.
     """

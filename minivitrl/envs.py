@@ -180,3 +180,24 @@ class DMCEnv:
 def make_env(task: str, seed: int = 0, **kwargs) -> DMCEnv:
     """A paper task ('cartpole-swingup', 'cup-catch', ...) or any suite 'domain-task'."""
     return DMCEnv(task, seed, **kwargs)
+
+
+def random_returns(task: str, episodes: int = 20, seed: int = 0,
+                   action_repeat: int | None = None) -> list[float]:
+    """Episode returns of uniformly random actions in [-1, 1]^A, each held for the task's
+    action repeat as in the trainer's first `init_steps`: the floor every learning curve is
+    judged against (lessons 05, 08). States only: the return does not depend on pixels."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    env = make_env(task, seed, pixels=False, action_repeat=action_repeat)
+    rng = np.random.default_rng(seed)
+    returns = []
+    for _ in range(episodes):
+        env.reset()
+        done, total = False, 0.0
+        while not done:
+            _, reward, terminated, truncated, _ = env.step(rng.uniform(-1.0, 1.0, env.action_dim))
+            total += reward
+            done = terminated or truncated
+        returns.append(total)
+    return returns

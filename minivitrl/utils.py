@@ -29,12 +29,22 @@ def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
 
 
 def orthogonal_init(module: nn.Module) -> None:
-    """Orthogonal weights, zero biases: the initialisation SAC-AE and DrQ use."""
-    if isinstance(module, (nn.Linear, nn.Conv2d)):
-        nn.init.orthogonal_(module.weight.data, gain=nn.init.calculate_gain("relu")
-                            if isinstance(module, nn.Conv2d) else 1.0)
-        if module.bias is not None:
-            module.bias.data.zero_()
+    """Orthogonal Linear weights; delta-orthogonal convolutions; zero biases (SAC-AE, RAD).
+
+    A delta-orthogonal kernel is zero except at its centre tap, which holds an orthogonal
+    (out x in) matrix with ReLU gain (Xiao et al. 2018): at initialisation each convolution
+    is an orthogonal map of its input channels, so the signal keeps its scale through depth.
+    """
+    if isinstance(module, nn.Linear):
+        nn.init.orthogonal_(module.weight.data)
+    elif isinstance(module, nn.Conv2d):
+        w = module.weight.data
+        w.zero_()
+        nn.init.orthogonal_(w[:, :, w.shape[2] // 2, w.shape[3] // 2], gain=nn.init.calculate_gain("relu"))
+    else:
+        return
+    if module.bias is not None:
+        module.bias.data.zero_()
 
 
 def set_seed(seed: int) -> None:

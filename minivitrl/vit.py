@@ -3,8 +3,8 @@
 The paper's ViT (Table II): the 84x84x9 stack is cut into 12x12 patches (7x7 = 49 tokens),
 each flattened patch is linearly embedded to width 128, a learnable 1-D positional
 embedding is added, and 4 pre-norm transformer blocks (8 heads, MLP dim 128) mix them.
-There is no CLS token: the RL feature is the 49 tokens flattened -> Linear -> LayerNorm
--> tanh, the same head as the CNN's (NOTES 6), so SAC sees a 128-d vector either way.
+There is no CLS token: the RL feature is the 49 tokens flattened -> Linear -> LayerNorm,
+the same head as the CNN's (NOTES 6), so SAC sees a 128-d vector either way.
 
 For the auxiliary tasks (lesson 07) `forward_tokens` also takes
   ids_keep  the indices of the tokens to keep (MAE: the encoder sees visible patches only),
@@ -49,21 +49,23 @@ def unpatchify(patches: torch.Tensor, patch: int) -> torch.Tensor:
 
 
 def random_masking(batch_size: int, num_tokens: int, ratio: float, device=None):
-    """An independent random mask per sample (MAE sec. 3): exactly round(ratio * N) masked.
+    """An independent random mask per sample (MAE sec. 3): int(N * (1 - ratio)) tokens kept.
 
     Sorting uniform noise gives each sample a random permutation of its tokens; the first
-    N - round(ratio * N) of the permutation are kept. Returns
+    N_keep of the permutation are kept. The count rounds the kept tokens down, as MAE's code
+    does (49 tokens: 12 kept at 75 %, 29 at 40 %, 24 at 50 %; docs/paper-notes.md, 10); the
+    1e-9 only stops float error (10 * (1 - 0.9) = 0.99999...) from dropping one more. Returns
       ids_keep     (B, N_keep)  indices of the visible tokens, in shuffled order,
       mask         (B, N) bool  True = masked, in the original token order,
       ids_restore  (B, N)       argsort of the shuffle: gathering [visible, masked] tokens
                                 with it puts every token back in its place.
     """
-    num_masked = round(ratio * num_tokens)
+    num_keep = int(num_tokens * (1 - ratio) + 1e-9)
     noise = torch.rand(batch_size, num_tokens, device=device)
     ids_shuffle = noise.argsort(dim=1)
     ids_restore = ids_shuffle.argsort(dim=1)
-    ids_keep = ids_shuffle[:, : num_tokens - num_masked]
-    mask = ids_restore >= num_tokens - num_masked
+    ids_keep = ids_shuffle[:, :num_keep]
+    mask = ids_restore >= num_keep
     return ids_keep, mask, ids_restore
 
 

@@ -368,9 +368,9 @@ def pf_float_output(images, patch):
     return patchify(images.float(), patch)
 
 
-def _masking(noise, ratio, count=round):
+def _masking(noise, ratio, count=None):
     b, n = noise.shape
-    keep = n - count(ratio * n)
+    keep = int(n * (1 - ratio) + 1e-9) if count is None else n - count(ratio * n)
     ids_shuffle = noise.argsort(dim=1)
     ids_restore = ids_shuffle.argsort(dim=1)
     return ids_shuffle[:, :keep], ids_restore >= keep, ids_restore
@@ -385,8 +385,9 @@ def rm_coin_flips(b, n, ratio):
     return ids_keep, torch.rand(b, n) < ratio, ids_restore
 
 
-def rm_int_count(b, n, ratio):
-    return _masking(torch.rand(b, n), ratio, count=int)
+def rm_round_count(b, n, ratio):
+    """Counts the masked tokens with round(): one token off MAE's count at 50 % and 60 %."""
+    return _masking(torch.rand(b, n), ratio, count=round)
 
 
 def rm_inverted(b, n, ratio):
@@ -498,7 +499,7 @@ WRONG = [
     ("check_patchify", pf_float_output, "keep dtype torch.uint8"),
     ("check_random_masking", rm_same_for_all, "the same mask in every sample"),
     ("check_random_masking", rm_coin_flips, "coin flip"),
-    ("check_random_masking", rm_int_count, "use round"),
+    ("check_random_masking", rm_round_count, "count the kept tokens as MAE does"),
     ("check_random_masking", rm_inverted, "inverted"),
     ("check_random_masking", rm_restore_is_shuffle, "inverse permutation"),
     ("check_random_masking", rm_numpy_rng, "torch.manual_seed"),

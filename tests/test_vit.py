@@ -49,17 +49,24 @@ def test_patchify_rejects_sizes_that_do_not_split():
         patchify(torch.zeros(1, 3, 84, 80), P)
 
 
-@pytest.mark.parametrize("ratio", [0.0, 0.4, 0.5, 0.75])
-def test_random_masking_masks_exactly_round_ratio_n_per_sample(ratio):
+@pytest.mark.parametrize("ratio, kept", [(0.0, 49), (0.4, 29), (0.5, 24), (0.6, 19), (0.75, 12), (0.9, 4)])
+def test_random_masking_keeps_mae_count_per_sample(ratio, kept):
+    """MAE keeps int(N * (1 - ratio)): rounding the kept count down (24 of 49 at 50 %, 19 at 60 %)."""
     torch.manual_seed(0)
     n = SIDE * SIDE
     ids_keep, mask, ids_restore = random_masking(64, n, ratio)
-    masked = round(ratio * n)
+    masked = n - kept
     assert mask.dtype == torch.bool and mask.shape == (64, n)
     assert (mask.sum(1) == masked).all()
     assert ids_keep.shape == (64, n - masked)
     assert not mask.gather(1, ids_keep).any()  # the kept ids are exactly the unmasked ones
     assert (ids_restore.sort(1).values == torch.arange(n)).all()  # a permutation per sample
+
+
+def test_random_masking_count_is_not_lost_to_float_error():
+    """10 * (1 - 0.9) is 0.9999999999999998 in floats: a plain int() would keep 0, not 1."""
+    ids_keep, mask, _ = random_masking(4, 10, 0.9)
+    assert ids_keep.shape == (4, 1) and (mask.sum(1) == 9).all()
 
 
 def test_masks_differ_across_samples():
@@ -96,7 +103,10 @@ def test_vit_has_the_paper_shape_and_the_cnn_interface(vit, obs):
     assert vit.blocks[0].attn.heads == 8 and vit.blocks[0].mlp[0].out_features == 128
     assert sum(p.numel() for p in vit.parameters()) == 1_374_208  # CNNEncoder: 5 048 352
     h = vit(obs)
-    assert h.shape == (3, 128) and h.dtype == torch.float32 and h.abs().max() <= 1
+    assert h.shape == (3, 128) and h.dtype == torch.float32
+    # The feature is a LayerNorm output (no tanh, as RAD): zero mean, unit variance per sample.
+    torch.testing.assert_close(h.mean(1), torch.zeros(3), atol=1e-5, rtol=0)
+    torch.testing.assert_close(h.var(1, correction=0), torch.ones(3), atol=1e-3, rtol=0)
     tokens, layers = vit.forward_tokens(obs)
     assert tokens.shape == (3, 49, 128) and len(layers) == 4
     assert all(a.shape == (3, 49, 128) for a in layers)
