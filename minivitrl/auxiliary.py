@@ -19,6 +19,56 @@ from .utils import orthogonal_init
 from .vit import Block, patchify, random_masking
 
 
+def mae_target(obs: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """Each patch's pixels in [0, 1], normalised by that patch's own mean and variance.
+
+    MAE (sec. 3, "reconstruction target") found this improves the representation: the
+    decoder is asked for local contrast and edges, not for the mean colour of a patch.
+    """
+    x = patchify(obs.float() / 255.0, patch_size)
+    mean, var = x.mean(-1, keepdim=True), x.var(-1, keepdim=True, correction=0)
+    return (x - mean) / (var + 1e-6).sqrt()
+
+
+def mae_loss(obs: torch.Tensor, pred: torch.Tensor, mask: torch.Tensor, patch_size: int) -> torch.Tensor:
+    """MSE between `pred` (B, N, p*p*C) and `mae_target(obs)`, averaged over each patch's
+    values and over the masked patches only (mask True): visible patches were seen by the
+    encoder, so reconstructing them teaches nothing (MAE sec. 3; lesson 07)."""
+    per_patch = (pred - mae_target(obs, patch_size)).pow(2).mean(-1)
+    return per_patch[mask].mean()
+
+
+def data2vec_target(layers: list[torch.Tensor], top_k: int = 2, mode: str = "mean") -> torch.Tensor:
+    """The teacher's block outputs [(B, N, D)] -> the regression target (B, N, D) (lesson 07).
+
+    Each block output gets a parameter-free LayerNorm per token (it stops the features from
+    collapsing to a constant), then mode 'mean' averages the top K (original Data2Vec) and
+    'sum' adds the top K + 1, the paper's literal t = sum_{i=0..K} LN(a^i) (NOTES 2).
+    No gradient flows: the teacher is the momentum encoder.
+    """
+    if mode not in ("mean", "sum"):
+        raise ValueError(f"unknown Data2Vec target {mode!r}; valid: mean, sum")
+    n = top_k if mode == "mean" else top_k + 1
+    if not 1 <= n <= len(layers):
+        raise ValueError(f"the target needs {n} blocks, the encoder has {len(layers)}")
+    with torch.no_grad():
+        total = sum(F.layer_norm(a.float(), a.shape[-1:]) for a in layers[-n:])
+        return total / n if mode == "mean" else total
+
+
+def info_nce(q: torch.Tensor, k: torch.Tensor, W: torch.Tensor):
+    """CURL's bilinear InfoNCE (lesson 07): -> (logits (B, B), loss).
+
+    logits[i, j] = q_i^T W k_j minus each row's max: the shift leaves the softmax (and the
+    loss) unchanged and keeps exp() in range once W has grown. loss = mean_i
+    -log softmax_j(logits[i, j]) at j = i (the paper's Eq. 3 lacks the minus, NOTES 4):
+    row i's positive is its own key, the other items of the batch are its negatives.
+    """
+    logits = q @ W @ k.T
+    logits = logits - logits.max(dim=1, keepdim=True).values
+    return logits, F.cross_entropy(logits, torch.arange(len(q), device=q.device))
+
+
 class MAE(nn.Module):
     """Masked autoencoder (He et al. 2022; paper sec. III-B).
 
@@ -58,19 +108,10 @@ class MAE(nn.Module):
         return self.pred(self.norm(x))
 
     def target(self, obs: torch.Tensor) -> torch.Tensor:
-        """Each patch's pixels in [0, 1], normalised by that patch's own mean and variance.
-
-        MAE (sec. 3, "reconstruction target") found this improves the representation: the
-        decoder is asked for local contrast and edges, not for the mean colour of a patch.
-        """
-        x = patchify(obs.float() / 255.0, self.patch_size)
-        mean, var = x.mean(-1, keepdim=True), x.var(-1, keepdim=True, correction=0)
-        return (x - mean) / (var + 1e-6).sqrt()
+        return mae_target(obs, self.patch_size)
 
     def forward_loss(self, obs: torch.Tensor, pred: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """MSE over the masked patches only: visible patches were seen, so they teach nothing."""
-        per_patch = (pred - self.target(obs)).pow(2).mean(-1)
-        return per_patch[mask].mean()
+        return mae_loss(obs, pred, mask, self.patch_size)
 
     def loss(self, obs, raw_obs, encoder, encoder_target):
         ids_keep, mask, ids_restore = random_masking(len(obs), encoder.num_patches,
@@ -103,17 +144,12 @@ class Data2Vec(nn.Module):
         if target not in ("mean", "sum"):
             raise ValueError(f"unknown Data2Vec target {target!r}; valid: mean, sum")
         self.mask_ratio, self.top_k, self.beta, self.target = mask_ratio, top_k, beta, target
+        data2vec_target([torch.zeros(1, 1, dim)] * (top_k + 1), top_k, target)  # validates K
         self.regressor = nn.Sequential(nn.Linear(dim, dim), nn.ReLU(inplace=True), nn.Linear(dim, dim))
         self.apply(orthogonal_init)
 
     def combine_layers(self, layers: list[torch.Tensor]) -> torch.Tensor:
-        """Block outputs [(B, N, D)] -> target (B, N, D): see the class docstring."""
-        n = self.top_k if self.target == "mean" else self.top_k + 1
-        if len(layers) < n:
-            raise ValueError(f"the target needs {n} blocks, the encoder has {len(layers)}")
-        normed = [F.layer_norm(a, a.shape[-1:]) for a in layers[-n:]]
-        total = torch.stack(normed).sum(0)
-        return total / n if self.target == "mean" else total
+        return data2vec_target(layers, self.top_k, self.target)
 
     @torch.no_grad()
     def forward_target(self, obs: torch.Tensor, encoder_target: nn.Module) -> torch.Tensor:
@@ -138,8 +174,9 @@ class Contrastive(nn.Module):
     what tells two frames of one task apart (where the pole is), at 1/8 of the RL head's size.
     The key reuses the head's weights under no_grad; its slow drift comes from the momentum
     encoder, the one copy the agent averages.
-    loss = -log softmax_j(q_i^T W k_j)[j = i] (the paper's Eq. 3 lacks the minus, NOTES 4):
-    row i's positive is its own key, the other items of the batch are its negatives.
+    The loss is `info_nce`. W starts at the identity, i.e. at the plain dot product of
+    SimCLR/MoCo, and learns from there; CURL's U(0, 1) start has an all-positive mean, so its
+    first logits rank keys by the sum of their coordinates rather than by similarity.
     Uses the first `batch_size` samples: 128 in the paper, which found a batch smaller than
     SAC's 512 stabilises this loss (Implementation Details).
     """
@@ -158,23 +195,11 @@ class Contrastive(nn.Module):
         tokens, _ = encoder.forward_tokens(obs)
         return self.head(tokens)
 
-    def logits(self, q: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
-        """(B, B) bilinear similarities q_i^T W k_j, minus each row's max.
-
-        The shift leaves the softmax (and the loss) unchanged and keeps exp() in range.
-        W starts at the identity, i.e. at the plain dot product of SimCLR/MoCo, and learns
-        from there; CURL's U(0, 1) start has an all-positive mean, so its first logits rank
-        keys by the sum of their coordinates rather than by similarity to the query.
-        """
-        logits = q @ self.W @ k.T
-        return logits - logits.max(dim=1, keepdim=True).values
-
     def loss(self, obs, raw_obs, encoder, encoder_target):
         n = self.batch_size
         q = self.project(encoder, obs[:n])
         with torch.no_grad():
             k = self.project(encoder_target, random_crop(raw_obs[:n], self.crop_size))
-        logits = self.logits(q, k)
-        labels = torch.arange(len(q), device=logits.device)
-        accuracy = (logits.argmax(1) == labels).float().mean().item()
-        return F.cross_entropy(logits, labels), {"contrastive_acc": accuracy}
+        logits, loss = info_nce(q, k, self.W)
+        accuracy = (logits.argmax(1) == torch.arange(len(q), device=q.device)).float().mean().item()
+        return loss, {"contrastive_acc": accuracy}

@@ -1027,7 +1027,7 @@ def check_info_nce(fn) -> None:
     hand-made batch, on the queries and keys of a real ViT + contrastive head for two random
     crops of walker-walk stacks with a non-symmetric W, and on logits in the thousands (a W
     that has grown), where exp() overflows unless the row max is subtracted first."""
-    from .auxiliary import Contrastive
+    from .auxiliary import Contrastive, info_nce
     from .vit import ViTEncoder
 
     chk = _Checker(fn, "contrastive logits and InfoNCE")
@@ -1047,8 +1047,7 @@ def check_info_nce(fn) -> None:
             ("the same queries, keys = queries + small noise, W = 40 I: logits in the thousands",
              real_q, real_q + 0.01 * torch.randn(real_q.shape, generator=g), 40 * torch.eye(128))):
         labels = torch.arange(len(q))
-        want_logits = Contrastive.logits(SimpleNamespace(W=W), q, k)
-        want_loss = F.cross_entropy(want_logits, labels)
+        want_logits, want_loss = info_nce(q, k, W)
         q_, w_ = q.clone().requires_grad_(True), W.clone().requires_grad_(True)
         ran, got = chk.call(case, q_, k.clone(), w_)
         if not ran:

@@ -69,12 +69,29 @@ def random_masking(batch_size: int, num_tokens: int, ratio: float, device=None):
     return ids_keep, mask, ids_restore
 
 
-class Attention(nn.Module):
-    """Multi-head self-attention: one fused qkv Linear, all heads in one SDPA call.
+def attention(qkv: torch.Tensor, heads: int) -> torch.Tensor:
+    """Multi-head self-attention from a fused projection: (B, N, 3D) -> (B, N, D) (lesson 06).
 
-    softmax(q k^T / sqrt(d_head)) v per head (Vaswani et al. 2017, Eq. 1); the heads are a
-    reshape of the width, not a Python loop.
+    qkv holds [q | k | v] along its last axis; each is split into `heads` slices of
+    d_head = D / heads values, and each head computes softmax(q k^T / sqrt(d_head)) v
+    (Vaswani et al. 2017, Eq. 1); the heads' outputs are concatenated back to width D.
+    The heads are a reshape of the width, not a Python loop: one SDPA call does them all.
     """
+    b, n, d3 = qkv.shape
+    d = d3 // 3
+    q, k, v = qkv.reshape(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+    if qkv.device.type == "cpu":
+        # SDPA's bf16 backward on this CPU took ~8x the fp32 one (torch.profiler, lesson
+        # 09), so the attention core stays fp32 there; the Linears around it take bf16.
+        with torch.autocast("cpu", enabled=False):
+            out = F.scaled_dot_product_attention(q.float(), k.float(), v.float())
+    else:
+        out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, d_head)
+    return out.transpose(1, 2).reshape(b, n, d)
+
+
+class Attention(nn.Module):
+    """Multi-head self-attention: one fused qkv Linear, `attention`, an output Linear."""
 
     def __init__(self, dim: int, heads: int):
         super().__init__()
@@ -85,16 +102,7 @@ class Attention(nn.Module):
         self.proj = nn.Linear(dim, dim)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        b, n, d = x.shape
-        q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, d // self.heads).permute(2, 0, 3, 1, 4)
-        if x.device.type == "cpu":
-            # SDPA's bf16 backward on this CPU took ~8x the fp32 one (torch.profiler, lesson
-            # 09), so the attention core stays fp32 there; the Linears around it take bf16.
-            with torch.autocast("cpu", enabled=False):
-                out = F.scaled_dot_product_attention(q.float(), k.float(), v.float())
-        else:
-            out = F.scaled_dot_product_attention(q, k, v)  # (B, heads, N, d_head)
-        return self.proj(out.transpose(1, 2).reshape(b, n, d))
+        return self.proj(attention(self.qkv(x), self.heads))
 
 
 class Block(nn.Module):

@@ -6,7 +6,7 @@ import torch
 import torch.nn.functional as F
 
 from minivitrl import load_run, make_agent, make_config, random_crop, random_masking, train
-from minivitrl.auxiliary import MAE, Contrastive, Data2Vec
+from minivitrl.auxiliary import MAE, Contrastive, Data2Vec, data2vec_target, info_nce, mae_loss
 from minivitrl.bench import filled_buffer
 from minivitrl.vit import ViTEncoder
 
@@ -108,8 +108,11 @@ def test_contrastive_logits_are_b_by_b_with_positives_on_the_diagonal():
     with torch.no_grad():
         task.W.copy_(torch.eye(16))
     q = F.normalize(torch.randn(6, 16), dim=1)
-    logits = task.logits(q, q)  # identical views, W = I: q_i . q_j is largest at j = i
+    logits, loss = info_nce(q, q, task.W)  # identical views, W = I: q_i . q_j is largest at j = i
     assert logits.shape == (6, 6)
+    # -log softmax at the diagonal, by hand
+    manual = -(logits.diag() - logits.exp().sum(1).log()).mean()
+    torch.testing.assert_close(loss, manual)
     assert (logits.argmax(1) == torch.arange(6)).all()
     assert torch.equal(logits.max(1).values, torch.zeros(6))  # each row's max subtracted
 
@@ -121,11 +124,12 @@ def test_contrastive_uses_its_batch_and_learns_identical_views():
     obs = torch.randint(0, 256, (12, 9, 84, 84), dtype=torch.uint8)
     task = Contrastive(dim=32, latent_dim=32, batch_size=8)
     seen = {}
-    logits_fn = task.logits
-    task.logits = lambda q, k: seen.setdefault("logits", logits_fn(q, k))
+    project = task.project
+    task.project = lambda enc, x: seen.setdefault(id(enc), project(enc, x))
     task.loss(obs, obs, encoder, target)
-    assert seen["logits"].shape == (8, 8)  # the first `batch_size` samples only
-    del task.logits
+    # the first `batch_size` samples only, for the query and for the key
+    assert seen[id(encoder)].shape == (8, 32) and seen[id(target)].shape == (8, 32)
+    del task.project
     # raw_obs already 84x84: the "second crop" is the same image, so keys match queries.
     opt = torch.optim.Adam([*encoder.parameters(), *task.parameters()], lr=1e-3)
     first, _ = task.loss(obs, obs, encoder, target)
@@ -205,3 +209,25 @@ def test_smoke_training_run(method, tmp_path):
     row = run.train[0]
     assert row["critic_loss"] is not None
     assert (row["aux_loss"] is None) == (method == "vit")
+
+
+def test_data2vec_target_is_the_mean_of_top_k_layer_norms_without_gradient():
+    torch.manual_seed(0)
+    layers = [torch.randn(2, 5, 8, requires_grad=True) * (i + 1) + i for i in range(4)]
+    ln = [F.layer_norm(a, (8,)) for a in layers]
+    mean = data2vec_target(layers, 2, "mean")
+    torch.testing.assert_close(mean, (ln[2] + ln[3]) / 2)
+    total = data2vec_target(layers, 2, "sum")  # the paper's K + 1 = 3 layers, summed
+    torch.testing.assert_close(total, ln[1] + ln[2] + ln[3])
+    assert not mean.requires_grad and not total.requires_grad
+    with pytest.raises(ValueError, match="needs 5 blocks"):
+        data2vec_target(layers, 4, "sum")
+    with pytest.raises(ValueError, match="valid: mean, sum"):
+        data2vec_target(layers, 2, "median")
+
+
+def test_mae_loss_function_is_what_the_module_uses():
+    torch.manual_seed(0)
+    obs = torch.randint(0, 256, (3, 9, 84, 84), dtype=torch.uint8)
+    pred, mask = torch.randn(3, 49, 1296), random_masking(3, 49, 0.75)[1]
+    torch.testing.assert_close(mae_loss(obs, pred, mask, 12), MAE(49, 12, 9).forward_loss(obs, pred, mask))

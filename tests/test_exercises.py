@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 
 from minivitrl import checks, patchify, random_crop, random_masking
-from minivitrl.auxiliary import MAE, Contrastive
+from minivitrl.auxiliary import MAE, Contrastive, info_nce
 from minivitrl.checks import CheckFailed
 from minivitrl.encoders import CNNEncoder
 from minivitrl.envs import DMCEnv
@@ -183,9 +183,8 @@ def library_mae_loss(obs, pred, mask, patch_size):
 
 
 def library_info_nce(q, k, W):
-    """Contrastive.logits and the cross-entropy of Contrastive.loss, for the given W."""
-    logits = Contrastive.logits(SimpleNamespace(W=W), q, k)
-    return logits, F.cross_entropy(logits, torch.arange(len(q)))
+    """The library's auxiliary.info_nce."""
+    return info_nce(q, k, W)
 
 
 LIBRARY = {

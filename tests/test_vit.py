@@ -152,3 +152,20 @@ def test_vit_plugs_into_sac():
 def test_bad_method_lists_the_vit_methods():
     with pytest.raises(ValueError, match="vit-mae.*vit-data2vec.*vit-contrastive"):
         make_agent("vit-bert", (9, 100, 100), 2)
+
+
+def test_attention_function_matches_a_loop_over_heads_and_is_a_reshape_of_the_width():
+    from minivitrl.vit import attention
+
+    torch.manual_seed(0)
+    qkv = torch.randn(2, 7, 3 * 24)
+    q, k, v = qkv.split(24, dim=-1)
+    heads = []
+    for h in range(3):
+        s = slice(8 * h, 8 * (h + 1))
+        w = F.softmax(q[..., s] @ k[..., s].transpose(1, 2) / 8 ** 0.5, dim=-1)
+        heads.append(w @ v[..., s])
+    torch.testing.assert_close(attention(qkv, 3), torch.cat(heads, -1))
+    # one head = plain softmax attention over the full width
+    w = F.softmax(q @ k.transpose(1, 2) / 24 ** 0.5, dim=-1)
+    torch.testing.assert_close(attention(qkv, 1), w @ v)
