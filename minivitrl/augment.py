@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import torch
 
+from .errors import ConfigError
+
 
 def random_crop(obs: torch.Tensor, size: int = 84, generator: torch.Generator | None = None) -> torch.Tensor:
     """(B, C, H, W) -> (B, C, size, size); offsets uniform on 0..H-size inclusive, per sample.
@@ -28,6 +30,8 @@ def random_crop(obs: torch.Tensor, size: int = 84, generator: torch.Generator | 
 def center_crop(obs: torch.Tensor, size: int = 84) -> torch.Tensor:
     """The deterministic crop used at evaluation time; works on (C,H,W) or (B,C,H,W)."""
     h, w = obs.shape[-2:]
+    if not 1 <= size <= min(h, w):
+        raise ConfigError(f"cannot centre-crop {h}x{w} images to {size}x{size}; valid sizes: 1..{min(h, w)}")
     top, left = (h - size) // 2, (w - size) // 2
     return obs[..., top: top + size, left: left + size]
 

@@ -1,26 +1,48 @@
-"""`python -m minivitrl train | plot | bench | tasks` (see README)."""
+"""`python -m minivitrl train | plot | bench | tasks` (see README).
+
+Every expected failure is one line on stderr and exit status 2: argparse's usage errors,
+and any MinivitrlError (bad input, a bad or foreign run folder, a corrupt checkpoint, an
+unknown MUJOCO_GL), caught once in `main`. Anything else is a bug and keeps its traceback.
+"""
 from __future__ import annotations
 
 import argparse
 import dataclasses
 import sys
 
-from .config import BUDGETS, Config, default_budget, make_config
+from .config import BUDGET_FIELDS, BUDGETS, Config, make_config
+from .errors import MinivitrlError
 
 _TYPES = {"int": int, "float": float, "str": str}
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with a usage error as one line instead of the whole usage text first."""
+
+    def error(self, message: str):
+        self.exit(2, f"minivitrl: error: {message} (see {self.prog} --help)\n")
+
+
+def add_config_flags(parser: argparse.ArgumentParser) -> None:
+    """One flag per Config field (`--batch-size` for batch_size); each defaults to None, so
+    a command can tell the flags that were given from those that were not."""
+    for f in dataclasses.fields(Config):
+        default = "from --budget" if f.name in BUDGET_FIELDS else repr(f.default)
+        if f.name == "budget":
+            default = "$MINIVITRL_BUDGET or lesson"
+        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_TYPES[f.type],
+                            default=None, help=f"default: {default}")
 
 
 def _train_parser(sub) -> None:
     p = sub.add_parser("train", help="train an agent; every Config field is a flag",
                        description="Train SAC from pixels. Budgets: " + ", ".join(
                            f"{k} ({', '.join(f'{n}={v}' for n, v in b.items())})" for k, b in BUDGETS.items()))
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run in --out from its checkpoint; may change "
+                        "--lr, --alpha-lr, --steps, --eval-every, --eval-episodes, --device, --precision")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
-    for f in dataclasses.fields(Config):
-        flag = "--" + f.name.replace("_", "-")
-        p.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=None,
-                       help=f"default: {f.default!r}" + (f" (budget: $MINIVITRL_BUDGET or lesson)"
-                                                          if f.name == "budget" else ""))
+    add_config_flags(p)
 
 
 def _fail(message: str) -> int:
@@ -28,40 +50,19 @@ def _fail(message: str) -> int:
     return 2
 
 
-def _check_device(device: str) -> None:
-    """A bad --device is a one-line usage error, not a traceback from inside the trainer."""
-    from .utils import pick_device
-
-    try:
-        pick_device(device)
-    except RuntimeError:  # torch.device() rejects the string itself
-        raise ValueError(f"unknown device {device!r}; valid: auto, cpu, cuda, cuda:N") from None
-
-
 def _train(args) -> int:
-    from .envs import check_task
-    from .methods import check_method
-    from .train import TrainingDiverged, train
+    from .train import load_config, train
 
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
+             if getattr(args, f.name) is not None}
     if args.resume:
         if not args.out:
             return _fail("--resume needs --out RUN_DIR, the run to continue")
-        cfg = Config(out=args.out)
+        cfg = dataclasses.replace(load_config(args.out), **given)
     else:
-        try:
-            if overrides["task"] is not None:
-                check_task(overrides["task"])
-            if overrides["method"] is not None:
-                check_method(overrides["method"])
-            cfg = make_config(overrides.pop("budget") or default_budget(), **overrides)
-            _check_device(cfg.device)
-        except ValueError as exc:
-            return _fail(str(exc))
+        cfg = make_config(given.pop("budget", None), **given)
     try:
         run_dir = train(cfg, resume=args.resume, progress=not args.no_progress)
-    except (FileExistsError, FileNotFoundError, TrainingDiverged, MemoryError) as exc:
-        return _fail(str(exc))
     except KeyboardInterrupt:
         print(f"\ninterrupted; continue with: python -m minivitrl train --resume --out {cfg.out}",
               file=sys.stderr)
@@ -74,10 +75,7 @@ def _plot(args) -> int:
     from .runs import plot_runs
 
     out = args.out or f"{args.runs[0].rstrip('/')}/curve.png"
-    try:
-        plot_runs(args.runs, out=out, x=args.x)
-    except FileNotFoundError as exc:
-        return _fail(str(exc))
+    plot_runs(args.runs, out=out, x=args.x)
     print(f"learning curves written to {out}")
     return 0
 
@@ -92,7 +90,7 @@ def _tasks(args) -> int:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m minivitrl", description=(
+    parser = _Parser(prog="python -m minivitrl", description=(
         "minivitrl: SAC from pixels (RAD and ViT encoders, MAE/Data2Vec/contrastive "
         "auxiliary losses) on DeepMind Control."))
     sub = parser.add_subparsers(dest="command", metavar="{train,plot,bench,tasks}")
@@ -108,4 +106,7 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return {"train": _train, "plot": _plot, "bench": lambda a: a.func(a), "tasks": _tasks}[args.command](args)
+    try:
+        return {"train": _train, "plot": _plot, "bench": lambda a: a.func(a), "tasks": _tasks}[args.command](args)
+    except MinivitrlError as exc:
+        return _fail(str(exc))

@@ -1,18 +1,45 @@
 """Every hyperparameter of a run in one typed dataclass, plus named budgets (lesson 05).
 
-Defaults are the paper's Table II (see docs/paper-notes.md; "NOTES n" below is its decision n). Budgets only change how
-long a run is and how big its batches are; a field given explicitly always wins.
+Defaults are the paper's Table II (see docs/paper-notes.md; "NOTES n" below is its decision n)
+and the `lesson` budget's lengths, so `Config()` is a valid run. Budgets only change how long
+a run is and how big its batches are; a field given explicitly always wins.
 Unit: `steps`, `init_steps` and `eval_every` count *agent steps* (policy decisions);
 one agent step = `action_repeat` env frames.
+
+`Config.validate()` is the one gate: the CLI, `make_config`, `train` (new and resumed) and
+`make_agent` call it, so a bad value fails at once, in one line naming it and what is valid,
+before anything is built or written.
 """
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 from dataclasses import dataclass
 
-from .envs import ACTION_REPEAT
-from .utils import PRECISIONS
+from .envs import ACTION_REPEAT, check_task
+from .errors import ConfigError
+from .utils import PRECISIONS, pick_device
+
+# Each budget says its unit: agent steps, except `frames` (env frames, divided by the
+# task's action repeat: the PlaNet/CURL "100K" benchmark counts env frames).
+BUDGETS: dict[str, dict] = {
+    # a minute or two: CI and `make test`
+    "smoke": dict(steps=200, init_steps=100, eval_every=100, eval_episodes=1,
+                  batch_size=32, replay_capacity=10_000),
+    # about 10-15 minutes for RAD on a 2-core CPU: a real, short learning curve
+    "lesson": dict(steps=3_000, init_steps=1_000, eval_every=500, eval_episodes=5,
+                   batch_size=128, replay_capacity=100_000),
+    # 100 000 env frames per task, evaluated every 10 000 frames
+    "cpu-100k": dict(frames=100_000, eval_every_frames=10_000, init_steps=1_000,
+                     eval_episodes=10, batch_size=128, replay_capacity=100_000),
+    # Table II exactly: 500 000 agent steps, batch 512
+    "paper": dict(steps=500_000, init_steps=1_000, eval_every=10_000, eval_episodes=10,
+                  batch_size=512, replay_capacity=100_000),
+}
+BUDGET_FIELDS = ("steps", "init_steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity")
+_LESSON = BUDGETS["lesson"]
+MAX_SEED = 2**31 - 1  # NumPy and dm_control take 32-bit seeds; the eval env uses seed + 100 000
 
 
 @dataclass
@@ -21,22 +48,22 @@ class Config:
     task: str = "cartpole-swingup"
     method: str = "rad"
     seed: int = 1
-    budget: str = "lesson"
+    budget: str = "lesson"           # a label once built: make_config applies a budget's lengths
     out: str = ""                    # run folder; empty = runs/{task}-{method}-s{seed}
-    device: str = "auto"             # auto | cpu | cuda
+    device: str = "auto"             # auto | cpu | cuda | cuda:N
     precision: str = "auto"          # auto | fp32 | bf16 (auto: bf16 where it is native and pays)
     # environment (Table II)
     action_repeat: int = 0           # 0 = the paper's per-task value
     image_size: int = 100
     crop_size: int = 84
     frame_stack: int = 3
-    # length of the run (set by the budget unless given)
-    steps: int = 0
-    init_steps: int = 0              # uniform random actions, no updates, before learning
-    eval_every: int = 0
-    eval_episodes: int = 0
-    batch_size: int = 0
-    replay_capacity: int = 0
+    # length of the run (the `lesson` budget's; make_config sets another budget's)
+    steps: int = _LESSON["steps"]
+    init_steps: int = _LESSON["init_steps"]  # uniform random actions, no updates, before learning
+    eval_every: int = _LESSON["eval_every"]
+    eval_episodes: int = _LESSON["eval_episodes"]
+    batch_size: int = _LESSON["batch_size"]
+    replay_capacity: int = _LESSON["replay_capacity"]
     # SAC (Table II and the SAC-AE conventions in NOTES)
     hidden_dim: int = 1024
     feature_dim: int = 128
@@ -69,29 +96,139 @@ class Config:
     contrastive_batch: int = 128
 
     def resolved_action_repeat(self) -> int:
+        """The one place `action_repeat = 0` becomes the paper's per-task value (2 elsewhere)."""
         return self.action_repeat or ACTION_REPEAT.get(self.task, 2)
+
+    @property
+    def run_name(self) -> str:
+        """The run folder's default name, `{task}-{method}-s{seed}` (under runs/)."""
+        return f"{self.task}-{self.method}-s{self.seed}"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
+    def validate(self) -> "Config":
+        """Check every field; raise ConfigError (or NotEnoughMemory) naming the first bad
+        value and what is valid. Returns self, so `Config(...).validate()` chains."""
+        from .methods import METHODS  # methods imports this module
 
-# Each budget says its unit: agent steps, except `frames` (env frames, divided by the
-# task's action repeat: the PlaNet/CURL "100K" benchmark counts env frames).
-BUDGETS: dict[str, dict] = {
-    # a minute or two: CI and `make test`
-    "smoke": dict(steps=200, init_steps=100, eval_every=100, eval_episodes=1,
-                  batch_size=32, replay_capacity=10_000),
-    # about 10-15 minutes for RAD on a 2-core CPU: a real, short learning curve
-    "lesson": dict(steps=3_000, init_steps=1_000, eval_every=500, eval_episodes=5,
-                   batch_size=128, replay_capacity=100_000),
-    # 100 000 env frames per task, evaluated every 10 000 frames
-    "cpu-100k": dict(frames=100_000, eval_every_frames=10_000, init_steps=1_000,
-                     eval_episodes=10, batch_size=128, replay_capacity=100_000),
-    # Table II exactly: 500 000 agent steps, batch 512
-    "paper": dict(steps=500_000, init_steps=1_000, eval_every=10_000, eval_episodes=10,
-                  batch_size=512, replay_capacity=100_000),
-}
-BUDGET_FIELDS = ("steps", "init_steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity")
+        for f in dataclasses.fields(self):
+            value, kind = getattr(self, f.name), f.type
+            ok = (isinstance(value, int) and not isinstance(value, bool) if kind == "int" else
+                  isinstance(value, (int, float)) and not isinstance(value, bool) if kind == "float" else
+                  isinstance(value, str))
+            if not ok:
+                raise ConfigError(f"{f.name} must be {_KIND[kind]}, got {value!r}")
+        for name, allowed in (("method", METHODS), ("budget", BUDGETS), ("precision", PRECISIONS),
+                              ("d2v_target", ("mean", "sum"))):
+            if getattr(self, name) not in allowed:
+                raise ConfigError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(allowed)}")
+        try:
+            check_task(self.task)
+        except ValueError as exc:  # envs raises a plain ValueError naming the valid tasks
+            raise ConfigError(str(exc)) from None
+        pick_device(self.device)
+        for name, ok, valid in _RULES:
+            if not ok(getattr(self, name)):
+                raise ConfigError(f"{name} must be {valid}, got {getattr(self, name)!r}")
+        self._check_together(METHODS[self.method][1])
+        return self
+
+    def _check_together(self, pixels: bool) -> None:
+        """Rules between fields, then the memory the run will need."""
+        def need(ok: bool, message: str) -> None:
+            if not ok:
+                raise ConfigError(message)
+
+        need(self.log_std_min < self.log_std_max,
+             f"log_std_min ({self.log_std_min}) must be below log_std_max ({self.log_std_max})")
+        stack = self.frame_stack if pixels else 1
+        need(self.replay_capacity > stack + 1, f"replay_capacity must exceed frame_stack + 1 = "
+             f"{stack + 1}, got {self.replay_capacity}")
+        need(self.batch_size <= self.replay_capacity, f"batch_size must be at most replay_capacity "
+             f"({self.replay_capacity:,}), got {self.batch_size:,}")
+        if pixels:
+            need(self.crop_size <= self.image_size, f"crop_size must be at most image_size "
+                 f"({self.image_size}), got {self.crop_size}")
+        if self.method == "rad":  # 4 convolutions, the first of stride 2 (encoders.CNNEncoder)
+            need(self.crop_size >= 15, f"crop_size must be at least 15 for the CNN's 4 convolutions, "
+                 f"got {self.crop_size}")
+        if self.method.startswith("vit"):
+            need(self.crop_size % self.patch_size == 0, f"patch_size must divide crop_size "
+                 f"({self.crop_size}), got {self.patch_size}; valid: "
+                 f"{', '.join(str(p) for p in range(1, self.crop_size + 1) if self.crop_size % p == 0)}")
+            need(self.vit_dim % self.vit_heads == 0, f"vit_heads must divide vit_dim ({self.vit_dim}), "
+                 f"got {self.vit_heads}")
+            tokens = (self.crop_size // self.patch_size) ** 2
+            for name in ("mae_mask_ratio", "d2v_mask_ratio"):
+                ratio = getattr(self, name)
+                need(int(tokens * (1 - ratio) + 1e-9) >= 1, f"{name} {ratio} keeps none of the "
+                     f"{tokens} tokens; valid: at most {1 - 1 / tokens:.3f}")
+        if self.method == "vit-mae":
+            need(self.mae_decoder_dim % self.mae_decoder_heads == 0, f"mae_decoder_heads must divide "
+                 f"mae_decoder_dim ({self.mae_decoder_dim}), got {self.mae_decoder_heads}")
+        if self.method == "vit-data2vec":
+            top = self.d2v_top_k + (self.d2v_target == "sum")
+            need(top <= self.vit_depth, f"d2v_top_k must be at most vit_depth ({self.vit_depth})"
+                 f"{' - 1 with d2v_target sum' if self.d2v_target == 'sum' else ''}, got {self.d2v_top_k}")
+        if pixels:
+            self._check_memory()
+
+    def _check_memory(self) -> None:
+        """The replay buffer as the trainer sizes it, the checkpoint's copy of it, and one
+        sampled batch (its uint8 stacks and float crops; the networks' activations come on
+        top), against what this process may use (replay.available_memory: the cgroup limit
+        where there is one)."""
+        from .replay import check_memory, slot_bytes
+
+        frame = (3, self.image_size, self.image_size)
+        slot = slot_bytes(frame, action_dim=6)  # 6: the largest action of the paper's tasks
+        per_sample = (self.frame_stack + 1) * slot + 2 * 3 * self.frame_stack * self.crop_size ** 2 * 5
+        slots = replay_slots(self)
+        check_memory(f"a replay buffer of {slots:,} frames ({self.image_size}x{self.image_size}) and "
+                     f"its checkpoint copy", slots, 2 * slot, "replay_capacity")
+        check_memory(f"a replay buffer of {slots:,} frames, its checkpoint copy and a batch of "
+                     f"{self.batch_size:,}", self.batch_size, per_sample, "batch_size", fixed=2 * slots * slot)
+
+
+def replay_slots(cfg: Config) -> int:
+    """Slots the trainer's buffer gets: a run fills at most one per step and one per episode
+    start (2 x steps), so a short run neither claims nor is refused memory it cannot use.
+    Below that bound the ring never wraps, so the run is the same as with the full capacity."""
+    return min(cfg.replay_capacity, 2 * cfg.steps + 1)
+
+
+_KIND = {"int": "an integer", "float": "a number", "str": "a string"}
+_FINITE = math.isfinite
+
+
+def _positive(x):
+    return x > 0 and _FINITE(x)
+
+
+def _unit_open_closed(x):  # (0, 1]
+    return 0 < x <= 1
+
+
+_RULES = [  # (field, test, what is valid)
+    ("seed", lambda x: 0 <= x <= MAX_SEED, f"an integer in 0..{MAX_SEED}"),
+    ("action_repeat", lambda x: 0 <= x <= 1000, "in 1..1000 env frames, or 0 for the task's own"),
+    ("init_steps", lambda x: x >= 0, ">= 0"),
+    *((name, _positive, "a positive integer") for name in (
+        "image_size", "crop_size", "frame_stack", "steps", "eval_every", "eval_episodes",
+        "batch_size", "replay_capacity", "hidden_dim", "feature_dim", "actor_update_every",
+        "target_update_every", "patch_size", "vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim",
+        "mae_decoder_dim", "mae_decoder_depth", "mae_decoder_heads", "d2v_top_k", "contrastive_batch")),
+    *((name, _positive, "a finite number > 0") for name in ("lr", "alpha_lr", "init_temperature", "d2v_beta")),
+    ("alpha_beta", lambda x: 0 <= x < 1, "in [0, 1)"),
+    ("discount", _unit_open_closed, "in (0, 1]"),
+    ("critic_tau", _unit_open_closed, "in (0, 1]"),
+    ("encoder_tau", _unit_open_closed, "in (0, 1]"),
+    ("log_std_min", _FINITE, "a finite number"),
+    ("log_std_max", _FINITE, "a finite number"),
+    ("mae_mask_ratio", lambda x: 0 < x < 1, "in (0, 1)"),
+    ("d2v_mask_ratio", lambda x: 0 < x < 1, "in (0, 1)"),
+]
 
 
 def default_budget() -> str:
@@ -100,33 +237,26 @@ def default_budget() -> str:
 
 
 def make_config(budget: str | None = None, **overrides) -> Config:
-    """A Config for `budget` (default: $MINIVITRL_BUDGET or lesson); overrides win.
-
-    Raises ValueError naming the valid choices for a bad budget, field or step count.
-    """
+    """A validated Config for `budget` (default: $MINIVITRL_BUDGET or lesson); overrides win
+    (None means "not given"). Raises ConfigError naming the bad budget, field or value."""
     budget = budget or default_budget()
     if budget not in BUDGETS:
-        raise ValueError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
-    names = {f.name for f in dataclasses.fields(Config)}
-    unknown = sorted(set(overrides) - names)
+        raise ConfigError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
+    names = [f.name for f in dataclasses.fields(Config)]
+    unknown = sorted(set(overrides) - set(names))
     if unknown:
-        raise ValueError(f"unknown config field(s) {', '.join(unknown)}; valid: {', '.join(sorted(names))}")
-    cfg = Config(budget=budget, **{k: v for k, v in overrides.items() if v is not None})
+        raise ConfigError(f"unknown config field(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+    given = {k: v for k, v in overrides.items() if v is not None}
+    cfg = Config(budget=budget, **given)
     preset = dict(BUDGETS[budget])
     repeat = cfg.resolved_action_repeat()
-    if "frames" in preset:
+    if "frames" in preset:  # validate() reports a bad action_repeat; keep the division safe
+        repeat = repeat if isinstance(repeat, int) and repeat >= 1 else 1
         preset["steps"] = preset.pop("frames") // repeat
         preset["eval_every"] = preset.pop("eval_every_frames") // repeat
     for name in BUDGET_FIELDS:
-        if overrides.get(name) is None:
+        if name not in given:
             setattr(cfg, name, preset[name])
-    for name in ("steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity"):
-        if getattr(cfg, name) <= 0:
-            raise ValueError(f"{name} must be a positive number, got {getattr(cfg, name)}")
-    if cfg.precision not in PRECISIONS:
-        raise ValueError(f"unknown precision {cfg.precision!r}; valid: {', '.join(PRECISIONS)}")
-    if cfg.init_steps < 0:
-        raise ValueError(f"init_steps must be >= 0, got {cfg.init_steps}")
-    if not cfg.out:
-        cfg.out = os.path.join("runs", f"{cfg.task}-{cfg.method}-s{cfg.seed}")
-    return cfg
+    if not cfg.out and isinstance(cfg.task, str) and isinstance(cfg.method, str):
+        cfg.out = os.path.join("runs", cfg.run_name)
+    return cfg.validate()

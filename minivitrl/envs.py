@@ -15,6 +15,8 @@ from collections import deque
 
 import numpy as np
 
+from .errors import MinivitrlError
+
 # Paper Table II; keys are the course's task names.
 ACTION_REPEAT = {
     "finger-spin": 2,
@@ -28,7 +30,7 @@ PAPER_TASKS = tuple(ACTION_REPEAT)
 _DOMAIN_ALIAS = {"cup": "ball_in_cup"}  # the paper's "cup-catch" is ball_in_cup/catch
 
 
-class RenderBackendError(RuntimeError):
+class RenderBackendError(MinivitrlError, RuntimeError):
     """No OpenGL backend that MuJoCo can render with headless."""
 
 
@@ -61,6 +63,18 @@ if "dm_control" in sys.modules and "MUJOCO_GL" not in os.environ:
     warnings.warn("dm_control was imported before minivitrl, so MUJOCO_GL could not be "
                   "chosen; import minivitrl first (or set MUJOCO_GL) if rendering fails")
 GL_BACKEND = choose_gl_backend()
+# What dm_control accepts in MUJOCO_GL (it raises at import for anything else); the last
+# ones turn rendering off, which state-only methods can live with.
+_GL_VALUES = ("egl", "osmesa", "glfw", "", "0", "1", "disable", "disabled", "enable", "enabled",
+              "false", "off", "on", "true")
+
+
+def check_gl_backend() -> None:
+    """A one-line error for a MUJOCO_GL that dm_control would reject at its import."""
+    value = os.environ.get("MUJOCO_GL", "")
+    if "dm_control" not in sys.modules and value.lower() not in _GL_VALUES:
+        raise RenderBackendError(f"MUJOCO_GL={value!r} is not a MuJoCo OpenGL backend; valid: egl, "
+                                 f"osmesa, glfw (or leave it unset and minivitrl picks one)")
 
 
 def split_task(task: str) -> tuple[str, str]:
@@ -73,6 +87,7 @@ def split_task(task: str) -> tuple[str, str]:
 
 def valid_tasks() -> list[str]:
     """Every `domain-task` name of the dm_control suite, in the course's spelling."""
+    check_gl_backend()
     from dm_control import suite
 
     alias = {v: k for k, v in _DOMAIN_ALIAS.items()}

@@ -11,6 +11,8 @@ auxiliary loss change (paper Fig. 1), so a method is just a recipe for those two
 """
 from __future__ import annotations
 
+import dataclasses
+
 from .auxiliary import MAE, Contrastive, Data2Vec
 from .config import Config
 from .encoders import CNNEncoder, IdentityEncoder
@@ -72,9 +74,10 @@ def uses_pixels(method: str) -> bool:
 
 
 def make_agent(method: str, obs_shape, action_dim: int, cfg: Config | None = None) -> SACAgent:
-    """The SAC agent of `method` for observations of `obs_shape` (e.g. (9, 100, 100))."""
-    check_method(method)
+    """The SAC agent of `method` for observations of `obs_shape` (e.g. (9, 100, 100)).
+    Raises ConfigError for a bad `cfg` (Config.validate, checked as a config of `method`)."""
     cfg = cfg or Config(method=method)
+    (cfg if cfg.method == method else dataclasses.replace(cfg, method=method)).validate()
     build, pixels = METHODS[method]
     encoder, aux = build(cfg, obs_shape, action_dim)
     agent = SACAgent(encoder, action_dim, cfg, pixels=pixels, aux=aux)

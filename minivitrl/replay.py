@@ -11,9 +11,12 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
+
+from .errors import NotEnoughMemory, RunFolderError
 
 
 @dataclass
@@ -25,19 +28,81 @@ class Batch:
     not_done: torch.Tensor   # (B, 1): 0 only where the episode *terminated*; 1 on truncation
 
 
+def _read_int(path) -> int | None:
+    try:
+        text = open(path).read().strip()
+    except OSError:
+        return None
+    return int(text) if text.isdigit() else None  # cgroup v2 writes "max" for no limit
+
+
+def _reclaimable(stat_path, key: str) -> int:
+    """Page cache the kernel drops before it refuses memory (counted in a cgroup's usage)."""
+    try:
+        with open(stat_path) as f:
+            return next((int(v) for k, v in (line.split() for line in f) if k == key), 0)
+    except (OSError, ValueError):
+        return 0
+
+
+def cgroup_available(proc: str = "/proc/self/cgroup", root: str = "/sys/fs/cgroup") -> int | None:
+    """Room left under the tightest memory limit of this process's cgroup and its parents
+    (v2: memory.max - memory.current; v1: memory.limit_in_bytes - memory.usage_in_bytes;
+    reclaimable page cache added back), or None where no limit is set. A container's limit
+    lives here, not in /proc/meminfo, which shows the host's memory."""
+    try:
+        lines = open(proc).read().splitlines()
+    except OSError:
+        return None
+    rooms = []
+    for line in lines:
+        _, controllers, path = line.split(":", 2)
+        if controllers == "":
+            base, files = root, ("memory.max", "memory.current", "memory.stat", "inactive_file")
+        elif "memory" in controllers.split(","):
+            base, files = os.path.join(root, "memory"), ("memory.limit_in_bytes", "memory.usage_in_bytes",
+                                                       "memory.stat", "total_inactive_file")
+        else:
+            continue
+        folder = Path(base, path.lstrip("/"))
+        # The limit may sit on a parent, and a cgroup namespace may show the path from `base`.
+        for d in [folder, *folder.parents][: len(folder.relative_to(base).parts) + 1]:
+            limit, usage = _read_int(d / files[0]), _read_int(d / files[1])
+            if limit is not None and usage is not None:
+                rooms.append(limit - usage + _reclaimable(d / files[2], files[3]))
+    return max(0, min(rooms)) if rooms else None
+
+
 def available_memory() -> int | None:
-    """Bytes the OS can still give us (Linux MemAvailable), or None where unknown."""
+    """Bytes this process may still claim: the OS's MemAvailable (Linux), capped by the
+    cgroup limit where there is one; None where neither is known."""
+    known = [cgroup_available()]
     try:
         with open("/proc/meminfo") as f:
-            for line in f:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
+            known += [int(line.split()[1]) * 1024 for line in f if line.startswith("MemAvailable:")]
     except OSError:
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
+        try:
+            known.append(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+        except (ValueError, OSError, AttributeError):
+            pass
+    known = [k for k in known if k is not None]
+    return min(known) if known else None
+
+
+def check_memory(what: str, count: int, per_item: int, item: str, fixed: int = 0) -> None:
+    """Raise NotEnoughMemory when `fixed` + `count` x `per_item` bytes exceed 90 % of
+    `available_memory()` (the rest is headroom for the networks and torch itself), naming
+    the largest `item` that fits."""
+    need, free = fixed + count * per_item, available_memory()
+    if free is not None and need > 0.9 * free:
+        fits = max(0, int((0.9 * free - fixed) // per_item))
+        raise NotEnoughMemory(f"{what} needs {need / 2**30:.2f} GiB but this process may use only "
+                              f"{free / 2**30:.2f} GiB; use a {item} of at most {fits:,}")
+
+
+def slot_bytes(frame_shape, action_dim: int, item: int = 1) -> int:
+    """One replay slot: a frame of `item`-byte values plus action, reward, not_done, step."""
+    return int(np.prod(frame_shape)) * item + 4 * (action_dim + 2) + 8
 
 
 class ReplayBuffer:
@@ -54,14 +119,9 @@ class ReplayBuffer:
         self.frame_shape, self.frame_stack = tuple(frame_shape), frame_stack
         self.capacity, self.action_dim = capacity, action_dim
         item = torch.empty((), dtype=dtype).element_size()
-        frame_bytes = int(np.prod(frame_shape)) * item
-        self.nbytes = capacity * (frame_bytes + 4 * (action_dim + 2) + 8)
-        free = available_memory()
-        if free is not None and self.nbytes > 0.9 * free:
-            raise MemoryError(
-                f"a replay buffer of {capacity:,} frames of shape {self.frame_shape} needs "
-                f"{self.nbytes / 2**30:.2f} GiB but only {free / 2**30:.2f} GiB is available; "
-                f"use a capacity of at most {int(0.9 * free / (self.nbytes / capacity)):,}")
+        self.nbytes = capacity * slot_bytes(frame_shape, action_dim, item)
+        check_memory(f"a replay buffer of {capacity:,} frames of shape {self.frame_shape}",
+                     capacity, self.nbytes // capacity, "capacity")
         self.frames = torch.empty((capacity, *frame_shape), dtype=dtype)  # pages claimed as filled
         self.actions = torch.zeros((capacity, action_dim), dtype=torch.float32)
         self.rewards = torch.zeros((capacity, 1), dtype=torch.float32)
@@ -136,16 +196,29 @@ class ReplayBuffer:
         return Batch(put(obs), put(self.actions[slots]), put(self.rewards[slots]),
                      put(next_obs), put(self.not_dones[slots]))
 
+    _RING = ("frames", "actions", "rewards", "not_dones", "step_in_episode")
+
     def state_dict(self) -> dict:
+        """Tensors and plain values (a weights-only load accepts them). A full buffer is
+        saved as it is, with no copy; a partly filled one copies its filled slots only, so
+        a checkpoint never needs more than one extra buffer of memory."""
         n = self.size
-        return {"frames": self.frames[:n].clone(), "actions": self.actions[:n].clone(),
-                "rewards": self.rewards[:n].clone(), "not_dones": self.not_dones[:n].clone(),
-                "step_in_episode": self.step_in_episode[:n].clone(), "ptr": self.ptr,
-                "size": n, "episode_open": self._episode_open, "t": getattr(self, "_t", 0)}
+        return {**{k: getattr(self, k) if n == self.capacity else getattr(self, k)[:n].clone()
+                   for k in self._RING},
+                "capacity": self.capacity, "ptr": self.ptr, "size": n,
+                "episode_open": self._episode_open, "t": getattr(self, "_t", 0)}
 
     def load_state_dict(self, state: dict) -> None:
+        """Restore a buffer saved by `state_dict`; a buffer that never wrapped may move into
+        a larger one (a resumed run with more steps)."""
         n = state["size"]
-        for name in ("frames", "actions", "rewards", "not_dones", "step_in_episode"):
+        wrapped = n == state["capacity"] and state["capacity"] != self.capacity
+        if n > self.capacity or wrapped or tuple(state["frames"].shape[1:]) != self.frame_shape:
+            raise RunFolderError(
+                f"the checkpoint's replay ({n:,} of {state['capacity']:,} slots of "
+                f"{tuple(state['frames'].shape[1:])}) does not fit this run's buffer "
+                f"({self.capacity:,} slots of {self.frame_shape})")
+        for name in self._RING:
             getattr(self, name)[:n] = state[name]
         self.ptr, self.size = state["ptr"], n
         self._episode_open, self._t = state["episode_open"], state["t"]

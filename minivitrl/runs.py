@@ -3,8 +3,16 @@ from __future__ import annotations
 
 import csv
 import json
+import os
 from dataclasses import dataclass
 from pathlib import Path
+
+from .errors import RunFolderError
+
+# metrics.csv's columns, in order (train.py writes them; see its docstring for the units)
+COLUMNS = ["kind", "step", "frame", "episode", "episode_reward", "eval_mean", "eval_std",
+           "critic_loss", "actor_loss", "alpha_loss", "aux_loss", "entropy", "q",
+           "temperature", "wall_time", "steps_per_sec"]
 
 
 @dataclass
@@ -21,39 +29,86 @@ class Run:
 
 
 def _number(value: str):
+    """'' -> None, '12' -> 12, '0.5' -> 0.5; ValueError for anything else."""
     if value == "":
         return None
     try:
         return int(value)
     except ValueError:
+        return float(value)
+
+
+def _rows(path: Path) -> list[dict]:
+    """metrics.csv -> rows of numbers; RunFolderError naming the first bad line."""
+    def bad(line: int, what: str):
+        return RunFolderError(f"{path} line {line}: {what}; valid rows have the {len(COLUMNS)} columns "
+                              f"{','.join(COLUMNS[:3])},... (a killed run's partial last row is repaired "
+                              f"by resuming it)")
+
+    rows = []
+    with open(path, newline="", encoding="utf-8", errors="replace") as f:
+        reader = csv.reader(f)
         try:
-            return float(value)
-        except ValueError:
-            return value
+            header = next(reader, None)
+            if header != COLUMNS:
+                raise bad(1, f"header {','.join(header or [])[:60]!r} is not minivitrl's")
+            for values in reader:
+                line = reader.line_num
+                if any("\0" in v for v in values):
+                    raise bad(line, "NUL bytes where a row should be")
+                if len(values) != len(COLUMNS):
+                    raise bad(line, f"{len(values)} fields instead of {len(COLUMNS)}")
+                row = dict(zip(COLUMNS, values))
+                if row["kind"] not in ("train", "eval"):
+                    raise bad(line, f"kind {row['kind'][:20]!r} is neither train nor eval")
+                try:
+                    row = {"kind": row["kind"], **{k: _number(v) for k, v in row.items() if k != "kind"}}
+                except ValueError:
+                    raise bad(line, "a value that is not a number") from None
+                if not all(isinstance(row[k], int) for k in ("step", "frame", "episode")):
+                    raise bad(line, "step, frame and episode must be integers")
+                rows.append(row)
+        except csv.Error as exc:
+            raise bad(reader.line_num, str(exc)) from None
+    return rows
 
 
 def load_run(run_dir) -> Run:
-    """A run folder written by `train` -> its config and its metrics as lists of dicts."""
+    """A run folder written by `train` -> its config and its metrics as lists of dicts.
+    Raises RunFolderError for a folder that is not a run or a log that is not whole."""
     path = Path(run_dir)
-    if not (path / "metrics.csv").exists():
-        raise FileNotFoundError(f"{path} is not a run folder (no metrics.csv)")
-    config = json.loads((path / "config.json").read_text())
-    with open(path / "metrics.csv", newline="") as f:
-        rows = [{k: _number(v) for k, v in row.items()} for row in csv.DictReader(f)]
+    if not (path / "metrics.csv").is_file():
+        raise RunFolderError(f"{path} is not a run folder (no metrics.csv)")
+    try:
+        config = json.loads((path / "config.json").read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RunFolderError(f"{path / 'config.json'} is missing or not JSON ({exc})") from None
+    if not isinstance(config, dict) or not {"task", "method", "seed"} <= set(config):
+        raise RunFolderError(f"{path / 'config.json'} is not a run's config (no task, method and seed)")
+    rows = _rows(path / "metrics.csv")
     return Run(path, config, [r for r in rows if r["kind"] == "train"],
                [r for r in rows if r["kind"] == "eval"])
 
 
 def plot_runs(run_dirs, out=None, x: str = "step"):
-    """Evaluation return (mean +- std over episodes) against agent steps or env frames."""
+    """Evaluation return (mean +- std over episodes) against agent steps or env frames.
+    With `out`, the PNG is written whole or not at all (temp file + rename)."""
+    if x not in ("step", "frame"):
+        raise RunFolderError(f"unknown x axis {x!r}; valid: step, frame")
+    runs = [load_run(d) for d in run_dirs]  # every run is read before anything is drawn
+    if out is not None:
+        out = Path(out)
+        folder = out.absolute().parent
+        if out.is_dir() or not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+            raise RunFolderError(f"cannot write the plot to {out}: "
+                                 f"{'it is a folder' if out.is_dir() else f'{folder} is not a writable folder'}")
     import matplotlib
     if out is not None:
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for run_dir in run_dirs:
-        run = load_run(run_dir)
+    for run in runs:
         xs = [r[x] for r in run.eval]
         mean = [r["eval_mean"] for r in run.eval]
         std = [r["eval_std"] for r in run.eval]
@@ -65,6 +120,17 @@ def plot_runs(run_dirs, out=None, x: str = "step"):
     ax.legend(fontsize=8)
     fig.tight_layout()
     if out is not None:
-        fig.savefig(out, dpi=120)
-        plt.close(fig)
+        kind, kinds = out.suffix.lstrip(".").lower() or "png", fig.canvas.get_supported_filetypes()
+        tmp = out.with_name(out.name + ".tmp")
+        try:
+            if kind not in kinds:
+                raise RunFolderError(f"cannot write the plot to {out}: unknown image type {kind!r}; "
+                                     f"valid: {', '.join(sorted(kinds))}")
+            fig.savefig(tmp, dpi=120, format=kind)
+            os.replace(tmp, out)
+        except OSError as exc:
+            tmp.unlink(missing_ok=True)
+            raise RunFolderError(f"cannot write the plot to {out}: {exc.strerror or exc}") from None
+        finally:
+            plt.close(fig)
     return fig

@@ -2,10 +2,13 @@
 from __future__ import annotations
 
 import random
+import re
 
 import numpy as np
 import torch
 from torch import nn
+
+from .errors import ConfigError
 
 
 def soft_update_params(net: nn.Module, target: nn.Module, tau: float) -> None:
@@ -56,10 +59,17 @@ def set_seed(seed: int) -> None:
 
 def pick_device(device: str = "auto") -> torch.device:
     """'auto' takes CUDA when present, else the CPU; 'cuda' without a GPU is an error."""
+    if not isinstance(device, str) or not re.fullmatch(r"auto|cpu|cuda(:\d+)?", device):
+        raise ConfigError(f"unknown device {device!r}; valid: auto, cpu, cuda, cuda:N")
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError("--device cuda was asked for but torch sees no CUDA GPU; use cpu or auto")
+    if device.startswith("cuda"):
+        count = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if count == 0:
+            raise ConfigError(f"device {device!r} was asked for but torch sees no CUDA GPU; "
+                              f"valid here: cpu, auto")
+        if torch.device(device).index is not None and torch.device(device).index >= count:
+            raise ConfigError(f"device {device!r} does not exist; valid: cuda:0..cuda:{count - 1}")
     return torch.device(device)
 
 
@@ -85,9 +95,24 @@ def resolve_precision(precision: str, device: torch.device, prefers_bf16: bool) 
     return precision
 
 
+def numpy_state(state: tuple) -> dict:
+    """A NumPy RandomState's state as a tensor and plain values, which a weights-only
+    `torch.load` accepts (an ndarray it refuses)."""
+    name, keys, pos, has_gauss, gauss = state
+    return {"name": name, "keys": torch.from_numpy(keys.astype(np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "gauss": float(gauss)}
+
+
+def numpy_state_tuple(state: dict) -> tuple:
+    """The inverse of `numpy_state`, for `RandomState.set_state`."""
+    return (state["name"], state["keys"].numpy().astype(np.uint32), state["pos"],
+            state["has_gauss"], state["gauss"])
+
+
 def rng_states() -> dict:
-    """Every RNG the trainer draws from, for a checkpoint that resumes bit-for-bit."""
-    state = {"python": random.getstate(), "numpy": np.random.get_state(),
+    """Every RNG the trainer draws from, for a checkpoint that resumes bit-for-bit; only
+    tensors and plain values, so the checkpoint loads with weights_only=True."""
+    state = {"python": random.getstate(), "numpy": numpy_state(np.random.get_state()),
              "torch": torch.get_rng_state()}
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
@@ -95,8 +120,9 @@ def rng_states() -> dict:
 
 
 def set_rng_states(state: dict) -> None:
-    random.setstate(state["python"])
-    np.random.set_state(state["numpy"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+    np.random.set_state(numpy_state_tuple(state["numpy"]))
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])

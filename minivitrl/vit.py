@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .encoders import Encoder, to_unit_float
+from .errors import ConfigError
 from .utils import orthogonal_init
 
 
@@ -30,8 +31,9 @@ def patchify(images: torch.Tensor, patch: int) -> torch.Tensor:
     channel fastest, as in MAE. A Linear on these vectors is a stride-`patch` convolution.
     """
     b, c, h, w = images.shape
-    if h % patch or w % patch:
-        raise ValueError(f"a {h}x{w} image does not split into {patch}x{patch} patches")
+    if not isinstance(patch, int) or patch < 1 or h % patch or w % patch:
+        raise ConfigError(f"a {h}x{w} image does not split into {patch!r}x{patch!r} patches; valid: "
+                          f"a patch size dividing {h} and {w}")
     x = images.reshape(b, c, h // patch, patch, w // patch, patch)
     x = torch.einsum("bchpwq->bhwpqc", x)
     return x.reshape(b, (h // patch) * (w // patch), patch * patch * c)
@@ -60,6 +62,8 @@ def random_masking(batch_size: int, num_tokens: int, ratio: float, device=None):
       ids_restore  (B, N)       argsort of the shuffle: gathering [visible, masked] tokens
                                 with it puts every token back in its place.
     """
+    if not 0 <= ratio < 1 or int(num_tokens * (1 - ratio) + 1e-9) < 1:
+        raise ConfigError(f"mask ratio {ratio!r} of {num_tokens} tokens: valid is 0 <= ratio < 1, keeping >= 1 token")
     num_keep = int(num_tokens * (1 - ratio) + 1e-9)
     noise = torch.rand(batch_size, num_tokens, device=device)
     ids_shuffle = noise.argsort(dim=1)

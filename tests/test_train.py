@@ -7,6 +7,7 @@ cartpole-swingup has 125 agent steps per episode; with eval_every=125 the checkp
 at steps 0, 125 and 250.
 """
 import csv
+import dataclasses
 import hashlib
 import importlib
 import json
@@ -17,6 +18,7 @@ import pytest
 import torch
 
 from minivitrl.config import make_config
+from minivitrl.errors import RunFolderError
 from minivitrl.sac import SACAgent
 from minivitrl.train import COLUMNS, TrainingDiverged, train
 
@@ -88,7 +90,7 @@ def runs(tmp_path_factory):
     out["rec_b1"] = Recorder(crash_at=140)
     with pytest.raises(RuntimeError, match="simulated crash"):
         run(cfg_b, out["rec_b1"])
-    out["ckpt_step_b1"] = torch.load(dir_b / "checkpoint.pt", weights_only=False)["step"]
+    out["ckpt_step_b1"] = torch.load(dir_b / "checkpoint.pt", weights_only=True)["step"]
     out["rows_b1"] = read_rows(dir_b)
 
     # Resumed, B crashes again: Ctrl-C in the evaluation at step 250, after the train row of
@@ -99,7 +101,7 @@ def runs(tmp_path_factory):
     out["rec_b2"] = Recorder()
     with pytest.raises(KeyboardInterrupt):
         run(cfg_b, out["rec_b2"], resume=True, evaluate=interrupted_eval)
-    out["ckpt_step_b2"] = torch.load(dir_b / "checkpoint.pt", weights_only=False)["step"]
+    out["ckpt_step_b2"] = torch.load(dir_b / "checkpoint.pt", weights_only=True)["step"]
     out["rows_b2"] = read_rows(dir_b)
 
     # Resumed again, B runs to the end.
@@ -117,7 +119,7 @@ def test_run_folder_holds_config_metrics_and_checkpoint(runs):
     config = json.loads((run_dir / "config.json").read_text())
     assert config == runs["cfg_a"].to_dict()
     assert config["budget"] == "smoke" and config["steps"] == 250 and config["batch_size"] == 16
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 250 and ckpt["episode"] == 2
     assert {"agent", "optimizers", "replay", "rng", "env_random", "eval_env_random",
             "log_offset"} <= set(ckpt)
@@ -207,8 +209,8 @@ def test_resumed_log_equals_the_uninterrupted_log(runs):
     assert strip_timing(a) == strip_timing(b)
     with open(runs["dir_b"] / "metrics.csv") as f:
         assert f.read().count("kind,step,frame") == 1  # one header
-    ckpt = torch.load(runs["dir_b"] / "checkpoint.pt", weights_only=False)
-    ref = torch.load(runs["dir_a"] / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(runs["dir_b"] / "checkpoint.pt", weights_only=True)
+    ref = torch.load(runs["dir_a"] / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == ref["step"] == 250
     for k, v in ref["agent"].items():
         assert torch.equal(v, ckpt["agent"][k]), k
@@ -226,13 +228,14 @@ def test_resuming_a_finished_run_changes_nothing(runs, tmp_path):
     assert (runs["dir_a"] / "metrics.csv").read_bytes() == before
 
 
-def test_an_existing_run_is_not_overwritten_and_resume_needs_a_checkpoint(runs, tmp_path):
+def test_an_existing_run_is_not_overwritten_and_resume_needs_a_run(runs, tmp_path):
     before = (runs["dir_a"] / "metrics.csv").read_bytes()
-    with pytest.raises(FileExistsError, match="resume"):
+    with pytest.raises(RunFolderError, match="--resume"):
         train(runs["cfg_a"], progress=False)
     assert (runs["dir_a"] / "metrics.csv").read_bytes() == before
-    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+    with pytest.raises(RunFolderError, match="nothing to resume"):
         train(make_config("smoke", out=str(tmp_path / "none"), **SMALL), resume=True, progress=False)
+    assert list(tmp_path.iterdir()) == []
 
 
 # --- divergence --------------------------------------------------------------------------
@@ -255,10 +258,24 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(tmp_path):
     assert "critic_loss" in message and "nan" in message and "step 130" in message
     assert str(run_dir) in message
     assert hashlib.sha256((run_dir / "checkpoint.pt").read_bytes()).hexdigest() == seen["ckpt"]
-    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=False)
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
     assert ckpt["step"] == 125
     assert all(torch.isfinite(v).all() for v in ckpt["agent"].values() if v.is_floating_point())
     rows = read_rows(run_dir)
     assert [(r["kind"], r["step"]) for r in rows] == [("eval", "0"), ("train", "125"), ("eval", "125")]
     assert ckpt["log_offset"] == (run_dir / "metrics.csv").stat().st_size
-    assert not (run_dir / "checkpoint.tmp").exists()
+    assert not (run_dir / "checkpoint.pt.tmp").exists()
+
+    # The message's advice works: resumed with a lower learning rate, the run continues from
+    # the kept checkpoint, uses the new rate and records the change.
+    assert "--lr 0.0005" in message
+    rec = Recorder()
+    run(dataclasses.replace(cfg, lr=5e-4), rec, resume=True)
+    assert rec.steps == list(range(126, 251))
+    ckpt = torch.load(run_dir / "checkpoint.pt", weights_only=True)
+    assert ckpt["step"] == 250
+    assert {g["lr"] for name in ("critic", "actor") for g in ckpt["optimizers"][name]["param_groups"]} == {5e-4}
+    assert ckpt["optimizers"]["alpha"]["param_groups"][0]["lr"] == cfg.alpha_lr
+    last = json.loads((run_dir / "machine.jsonl").read_text().splitlines()[-1])
+    assert last["from_step"] == 125 and last["changes"] == {"lr": [1e-3, 5e-4]}
+    assert json.loads((run_dir / "config.json").read_text())["lr"] == 5e-4
