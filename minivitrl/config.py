@@ -171,7 +171,7 @@ class Config:
             top = self.d2v_top_k + (self.d2v_target == "sum")
             need(top <= self.vit_depth, f"d2v_top_k must be at most vit_depth ({self.vit_depth})"
                  f"{' - 1 with d2v_target sum' if self.d2v_target == 'sum' else ''}, got {self.d2v_top_k}")
-        if pixels:
+        if pixels:  # a state buffer is a few MB; ReplayBuffer checks it when built
             self._check_memory()
 
     def _check_memory(self) -> None:

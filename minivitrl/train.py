@@ -119,10 +119,12 @@ def _load_checkpoint(path: Path, mmap: bool = False) -> dict:
     reads tensors only when touched (run_status wants the step, not the replay)."""
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-    except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, OSError) as exc:
-        why = "empty" if path.stat().st_size == 0 else (str(exc).strip().splitlines() or [type(exc).__name__])[0][:120]
-        raise RunFolderError(f"{path} is not a readable minivitrl checkpoint ({why}); move it away to "
-                             f"restart the run, or restore it") from None
+    except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, OSError, KeyError) as exc:
+        why = ("empty" if path.stat().st_size == 0 else
+               "it holds objects a weights-only load refuses: an older minivitrl's format, or not "
+               "minivitrl's" if "Unsupported global" in str(exc) else "cut short, or not a torch file")
+        raise RunFolderError(f"{path} is not a readable minivitrl checkpoint ({why}); restore it from "
+                             f"a copy, or start the run again in a new --out") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise RunFolderError(f"{path} is not a minivitrl checkpoint (format {CHECKPOINT_FORMAT} expected)")
     return ckpt

@@ -37,7 +37,9 @@ def test_help_lists_the_commands(tmp_path):
     (["--steps", "-3"], ["steps", "positive", "-3"]),
     (["--budget", "huge"], ["unknown budget", "'huge'", "smoke", "lesson", "cpu-100k", "paper"]),
     (["--device", "gpu"], ["unknown device", "'gpu'", "cpu", "cuda"]),
-], ids=["task", "method", "steps0", "steps-neg", "budget", "device"])
+    (["--steps", "abc"], ["--steps", "invalid int value: 'abc'", "--help"]),  # no usage dump
+    (["--lr", "nan"], ["lr", "nan", "finite"]),
+], ids=["task", "method", "steps0", "steps-neg", "budget", "device", "int-text", "lr-nan"])
 def test_bad_train_arguments_fail_in_one_line(tmp_path, args, must_name):
     out = tmp_path / "out"
     p = cli("train", *args, "--out", out, cwd=tmp_path)

@@ -179,7 +179,7 @@ CLI_CASES = [
     ("resume-foreign-ckpt", _edit("checkpoint.pt", lambda p: torch.save({"weights": torch.zeros(3)}, p)),
      ["train", "--resume", "--out", "run"], ["checkpoint.pt", "not a minivitrl checkpoint", "minivitrl-checkpoint-1"]),
     ("resume-code-in-ckpt", _edit("checkpoint.pt", _evil_pickle), ["train", "--resume", "--out", "run"],
-     ["checkpoint.pt", "not a readable minivitrl checkpoint"]),
+     ["checkpoint.pt", "not a readable minivitrl checkpoint", "weights-only load refuses"]),
     ("resume-bad-json", _edit("config.json", lambda p: p.write_text("{task: oops")), ["train", "--resume", "--out", "run"],
      ["config.json", "not readable JSON"]),
     ("resume-outdated-config", _edit("config.json", _outdated), ["train", "--resume", "--out", "run"],
