@@ -10,7 +10,7 @@ import argparse
 import dataclasses
 import sys
 
-from .config import BUDGET_FIELDS, BUDGETS, Config, make_config
+from .config import BUDGET_FIELDS, BUDGETS, RESUMABLE_FIELDS, Config, make_config
 from .errors import MinivitrlError
 
 _TYPES = {"int": int, "float": float, "str": str}
@@ -39,8 +39,8 @@ def _train_parser(sub) -> None:
                        description="Train SAC from pixels. Budgets: " + ", ".join(
                            f"{k} ({', '.join(f'{n}={v}' for n, v in b.items())})" for k, b in BUDGETS.items()))
     p.add_argument("--resume", action="store_true",
-                   help="continue the run in --out from its checkpoint; may change "
-                        "--lr, --alpha-lr, --steps, --eval-every, --eval-episodes, --device, --precision")
+                   help="continue the run in --out from its checkpoint; it may change " +
+                        ", ".join("--" + f.replace("_", "-") for f in RESUMABLE_FIELDS))
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_config_flags(p)
 

@@ -38,6 +38,8 @@ BUDGETS: dict[str, dict] = {
                   batch_size=512, replay_capacity=100_000),
 }
 BUDGET_FIELDS = ("steps", "init_steps", "eval_every", "eval_episodes", "batch_size", "replay_capacity")
+# What `train --resume` may change mid-run (train.py records each change in machine.jsonl).
+RESUMABLE_FIELDS = ("lr", "alpha_lr", "steps", "eval_every", "eval_episodes", "device", "precision")
 _LESSON = BUDGETS["lesson"]
 MAX_SEED = 2**31 - 1  # NumPy and dm_control take 32-bit seeds; the eval env uses seed + 100 000
 

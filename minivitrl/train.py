@@ -40,7 +40,7 @@ import torch
 from tqdm.auto import tqdm
 
 from .bench import machine_info
-from .config import Config, make_config, replay_slots
+from .config import RESUMABLE_FIELDS, Config, make_config, replay_slots
 from .envs import make_env
 from .errors import MinivitrlError, RunFolderError
 from .methods import make_agent, uses_pixels
@@ -49,7 +49,6 @@ from .runs import COLUMNS
 from .utils import numpy_state, numpy_state_tuple, rng_states, set_rng_states, set_seed
 
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
-RESUMABLE_FIELDS = ("lr", "alpha_lr", "steps", "eval_every", "eval_episodes", "device", "precision")
 CHECKPOINT_FORMAT = "minivitrl-checkpoint-1"
 _TEMP_FILES = {"config.json.tmp", "checkpoint.pt.tmp"}  # what a kill may leave beside the run
 
@@ -122,7 +121,7 @@ def _load_checkpoint(path: Path, mmap: bool = False) -> dict:
     except (EOFError, pickle.UnpicklingError, RuntimeError, ValueError, OSError, KeyError) as exc:
         why = ("empty" if path.stat().st_size == 0 else
                "it holds objects a weights-only load refuses: an older minivitrl's format, or not "
-               "minivitrl's" if "Unsupported global" in str(exc) else "cut short, or not a torch file")
+               "minivitrl's" if "GLOBAL" in str(exc) else "cut short, or not a torch file")
         raise RunFolderError(f"{path} is not a readable minivitrl checkpoint ({why}); restore it from "
                              f"a copy, or start the run again in a new --out") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
