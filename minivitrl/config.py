@@ -162,7 +162,8 @@ class Config:
             need(self.vit_dim % self.vit_heads == 0, f"vit_heads must divide vit_dim ({self.vit_dim}), "
                  f"got {self.vit_heads}")
             tokens = (self.crop_size // self.patch_size) ** 2
-            for name in ("mae_mask_ratio", "d2v_mask_ratio"):
+            name = {"vit-mae": "mae_mask_ratio", "vit-data2vec": "d2v_mask_ratio"}.get(self.method)
+            if name:  # vit.random_masking keeps int(N (1 - ratio)) tokens
                 ratio = getattr(self, name)
                 need(int(tokens * (1 - ratio) + 1e-9) >= 1, f"{name} {ratio} keeps none of the "
                      f"{tokens} tokens; valid: at most {1 - 1 / tokens:.3f}")

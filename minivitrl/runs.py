@@ -41,9 +41,8 @@ def _number(value: str):
 def _rows(path: Path) -> list[dict]:
     """metrics.csv -> rows of numbers; RunFolderError naming the first bad line."""
     def bad(line: int, what: str):
-        return RunFolderError(f"{path} line {line}: {what}; valid rows have the {len(COLUMNS)} columns "
-                              f"{','.join(COLUMNS[:3])},... (a killed run's partial last row is repaired "
-                              f"by resuming it)")
+        return RunFolderError(f"{path} line {line}: {what}; minivitrl's rows have the {len(COLUMNS)} columns "
+                              f"{','.join(COLUMNS[:3])},... (a killed run's cut last row: resume the run)")
 
     rows = []
     with open(path, newline="", encoding="utf-8", errors="replace") as f:

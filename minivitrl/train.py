@@ -83,18 +83,21 @@ def _write_atomic(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
+def _json(path: Path):
+    try:
+        return json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+
+
 def load_config(run_dir) -> Config:
     """The validated Config of a run folder; RunFolderError if there is none or it is bad."""
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise RunFolderError(f"nothing to resume: {path} does not exist")
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RunFolderError(f"{path} is not readable JSON ({exc})") from None
-    names = {f.name for f in dataclasses.fields(Config)}
+    data, names = _json(path), {f.name for f in dataclasses.fields(Config)}
     if not isinstance(data, dict):
-        raise RunFolderError(f"{path} holds {type(data).__name__}, not a run's config")
+        raise RunFolderError(f"{path} is not a JSON object of a run's config")
     unknown, missing = sorted(set(data) - names), sorted(names - set(data))
     if unknown or missing:
         raise RunFolderError(f"{path} was written by another minivitrl version: unknown field(s) "
@@ -103,14 +106,6 @@ def load_config(run_dir) -> Config:
         return Config(**data).validate()
     except MinivitrlError as exc:
         raise RunFolderError(f"{path}: {exc}") from None
-
-
-def _is_run_config(path: Path) -> bool:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
-        return False
-    return isinstance(data, dict) and {"task", "method", "seed", "steps"} <= set(data)
 
 
 def _load_checkpoint(path: Path, mmap: bool = False) -> dict:
@@ -146,7 +141,8 @@ def run_status(run_dir) -> str:
         raise RunFolderError(f"cannot write into the run folder {path}: it is not writable")
     if not set(os.listdir(path)) - _TEMP_FILES:
         return "new"
-    if not _is_run_config(path / "config.json"):
+    config = _json(path / "config.json")
+    if not (isinstance(config, dict) and {"task", "method", "seed", "steps"} <= set(config)):
         raise RunFolderError(f"{path} exists and is not a minivitrl run folder (no run's config.json); "
                              f"choose a new or empty --out")
     if (path / "checkpoint.pt").exists():
@@ -232,7 +228,8 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
 
     resume=True continues the run in `cfg.out` (a restartable one starts again); `cfg` must
     equal its config.json but for RESUMABLE_FIELDS. Raises a MinivitrlError for what a user
-    can fix (bad config, foreign or damaged run folder, NaN loss), before writing anything.
+    can fix: a bad config or a foreign or damaged run folder before anything is written, a
+    NaN loss (TrainingDiverged) with the last good checkpoint kept.
     """
     cfg = (cfg or make_config()).validate()
     run_dir = Path(cfg.out or Path("runs") / cfg.run_name)

@@ -181,7 +181,7 @@ CLI_CASES = [
     ("resume-code-in-ckpt", _edit("checkpoint.pt", _evil_pickle), ["train", "--resume", "--out", "run"],
      ["checkpoint.pt", "not a readable minivitrl checkpoint", "weights-only load refuses"]),
     ("resume-bad-json", _edit("config.json", lambda p: p.write_text("{task: oops")), ["train", "--resume", "--out", "run"],
-     ["config.json", "not readable JSON"]),
+     ["config.json", "not a JSON object"]),
     ("resume-outdated-config", _edit("config.json", _outdated), ["train", "--resume", "--out", "run"],
      ["another minivitrl version", "old_field", "missing field(s) lr"]),
     ("resume-invalid-config", _edit("config.json", _invalid_steps), ["train", "--resume", "--out", "run"],
