@@ -89,8 +89,20 @@ def load_run(run_dir) -> Run:
                [r for r in rows if r["kind"] == "eval"])
 
 
-def plot_runs(run_dirs, out=None, x: str = "step"):
-    """Evaluation return (mean +- std over episodes) against agent steps or env frames.
+def random_level(task: str, action_repeat: int = 0, episodes: int = 20) -> tuple[float, float]:
+    """(mean, std) return of uniformly random actions on `task` (envs.random_returns, seed 0):
+    the band a learning curve must clear to show learning (lessons 05, 08)."""
+    import numpy as np
+
+    from .envs import random_returns
+
+    returns = random_returns(task, episodes, seed=0, action_repeat=action_repeat or None)
+    return float(np.mean(returns)), float(np.std(returns))
+
+
+def plot_runs(run_dirs, out=None, x: str = "step", random_band: bool = True):
+    """Evaluation return (mean +- std over episodes) against agent steps or env frames,
+    with the random-action level of each task as a grey band (mean +- std, 20 episodes).
     With `out`, the PNG is written whole or not at all (temp file + rename)."""
     if x not in ("step", "frame"):
         raise RunFolderError(f"unknown x axis {x!r}; valid: step, frame")
@@ -113,6 +125,11 @@ def plot_runs(run_dirs, out=None, x: str = "step"):
         std = [r["eval_std"] for r in run.eval]
         ax.plot(xs, mean, marker="o", label=run.label)
         ax.fill_between(xs, [m - s for m, s in zip(mean, std)], [m + s for m, s in zip(mean, std)], alpha=0.2)
+    tasks = {(r.config["task"], r.config.get("action_repeat", 0)) for r in runs} if random_band else ()
+    for task, repeat in sorted(tasks):
+        mean, std = random_level(task, repeat)
+        ax.axhspan(mean - std, mean + std, color="grey", alpha=0.15, lw=0)
+        ax.axhline(mean, color="grey", ls="--", lw=1, label=f"random actions, {task} ({mean:.0f} ± {std:.0f})")
     ax.set_xlabel("agent steps" if x == "step" else "env frames (agent steps x action repeat)")
     ax.set_ylabel("evaluation return")
     ax.grid(alpha=0.3)

@@ -267,3 +267,43 @@ def test_gl_backend_is_headless():
 
     assert envs.GL_BACKEND == os.environ["MUJOCO_GL"]
     assert envs.GL_BACKEND in {"egl", "osmesa", "glfw"}
+
+
+def test_random_returns_are_seeded_and_use_the_tasks_action_repeat():
+    from minivitrl.envs import random_returns
+    from minivitrl.runs import random_level
+
+    a = random_returns("cartpole-swingup", 3, seed=0)
+    assert a == random_returns("cartpole-swingup", 3, seed=0)  # reproducible
+    assert a != random_returns("cartpole-swingup", 3, seed=1)
+    # Held for 8 frames (the paper's repeat) random actions swing the cart far more than
+    # fresh ones each frame: returns differ, so the repeat is really applied.
+    assert a != random_returns("cartpole-swingup", 3, seed=0, action_repeat=1)
+    assert all(0 <= r <= 1000 for r in a)
+    mean, std = random_level("cartpole-swingup", episodes=3)
+    assert mean == pytest.approx(np.mean(a)) and std == pytest.approx(np.std(a))
+    with pytest.raises(ValueError, match="episodes must be >= 1"):
+        random_returns("cartpole-swingup", 0)
+
+
+def test_plot_runs_draws_the_random_band(tmp_path):
+    import json
+
+    from minivitrl.runs import plot_runs, random_level
+    from minivitrl.train import COLUMNS
+
+    run = tmp_path / "run"
+    run.mkdir()
+    from minivitrl import Config
+
+    (run / "config.json").write_text(json.dumps(Config(task="cartpole-swingup").to_dict()))
+    rows = [",".join(COLUMNS)] + [",".join({"kind": "eval", "step": str(s), "frame": str(8 * s), "episode": "0",
+                                            "eval_mean": "100", "eval_std": "5"}.get(c, "") for c in COLUMNS)
+                                  for s in (0, 100)]
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    fig = plot_runs([run], random_band=True)
+    mean, _ = random_level("cartpole-swingup")
+    lines = {l.get_label(): l for l in fig.axes[0].get_lines()}
+    band = [l for name, l in lines.items() if name.startswith("random actions")]
+    assert len(band) == 1 and band[0].get_ydata()[0] == pytest.approx(mean)
+    assert not [l for l in plot_runs([run], random_band=False).axes[0].get_lines() if l.get_label().startswith("random")]
