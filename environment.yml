@@ -13,8 +13,10 @@ dependencies:
       - numpy>=1.24
       - matplotlib>=3.7
       - tqdm>=4.60
+      - scipy>=1.10
       - pytest>=7
       - nbval>=0.10
       - jupyterlab>=4
       - ipywidgets>=8
+      - ray>=2.40
       - -e .

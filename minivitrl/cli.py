@@ -1,4 +1,4 @@
-"""`python -m minivitrl train | plot | bench | tasks` (see README)."""
+"""`python -m minivitrl train | sweep | report | plot | bench | tasks` (see README)."""
 from __future__ import annotations
 
 import argparse
@@ -16,11 +16,22 @@ def _train_parser(sub) -> None:
                            f"{k} ({', '.join(f'{n}={v}' for n, v in b.items())})" for k, b in BUDGETS.items()))
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its checkpoint")
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    add_config_flags(p)
+
+
+def add_config_flags(p, exclude=()) -> None:
+    """Every Config field (but `exclude`) as a --flag whose default None means "not given"."""
     for f in dataclasses.fields(Config):
+        if f.name in exclude:
+            continue
         flag = "--" + f.name.replace("_", "-")
         p.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=None,
                        help=f"default: {f.default!r}" + (f" (budget: $MINIVITRL_BUDGET or lesson)"
                                                           if f.name == "budget" else ""))
+
+
+def config_overrides(args, exclude=()) -> dict:
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name not in exclude}
 
 
 def _fail(message: str) -> int:
@@ -43,7 +54,7 @@ def _train(args) -> int:
     from .methods import check_method
     from .train import TrainingDiverged, train
 
-    overrides = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)}
+    overrides = config_overrides(args)
     if args.resume:
         if not args.out:
             return _fail("--resume needs --out RUN_DIR, the run to continue")
@@ -95,8 +106,12 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m minivitrl", description=(
         "minivitrl: SAC from pixels (RAD and ViT encoders, MAE/Data2Vec/contrastive "
         "auxiliary losses) on DeepMind Control."))
-    sub = parser.add_subparsers(dest="command", metavar="{train,plot,bench,tasks}")
+    sub = parser.add_subparsers(dest="command", metavar="{train,sweep,report,plot,bench,tasks}")
     _train_parser(sub)
+    from .report import add_report_parser
+    from .sweep import add_sweep_parser
+    add_sweep_parser(sub)
+    add_report_parser(sub)
     p = sub.add_parser("plot", help="learning curves of one or more run folders -> PNG")
     p.add_argument("runs", nargs="+", help="run folders")
     p.add_argument("--out", help="PNG path (default: FIRST_RUN/curve.png)")
@@ -108,4 +123,4 @@ def main(argv=None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    return {"train": _train, "plot": _plot, "bench": lambda a: a.func(a), "tasks": _tasks}[args.command](args)
+    return {"train": _train, "plot": _plot, "tasks": _tasks}.get(args.command, lambda a: a.func(a))(args)
