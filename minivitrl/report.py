@@ -95,7 +95,8 @@ def collect(root, ats, unit: str = "step") -> dict:
                         cell["absent"][s] = note
                     else:
                         cell["scores"][s] = value
-    return {"seeds": seeds, "tasks": tasks, "configs": configs, "tables": tables, "unit": unit,
+    methods = [m for m in PAPER_METHODS if any(k[1] == m for k in runs)]
+    return {"seeds": seeds, "tasks": tasks, "methods": methods, "configs": configs, "tables": tables, "unit": unit,
             "budgets": sorted({c["budget"] for c in configs.values()})}
 
 
@@ -126,13 +127,14 @@ def _step_of(data, task: str, at: int) -> float:
 
 
 def aggregates(data, at, random: dict, reps: int = 50_000, seed: int = 0) -> dict:
-    """IQM and P(X > Y) with 95 % stratified-bootstrap intervals over the complete tasks,
-    and each claim's verdict. `random`: {task: returns of uniformly random actions}."""
-    table, n = data["tables"][at], len(data["seeds"])
+    """IQM and P(X > Y) with 95 % stratified-bootstrap intervals, and each claim's verdict,
+    over the tasks where every method of the sweep has every seed (a method the sweep never
+    ran is left out, and a claim about it cannot be decided). `random`: {task: returns}."""
+    table, n, methods = data["tables"][at], len(data["seeds"]), data["methods"]
     tasks = [t for t in data["tasks"] if t in PAPER_TASKS and
-             all(len(table[t][m]["scores"]) == n for m in PAPER_METHODS)]
+             all(len(table[t][m]["scores"]) == n for m in methods)]
     result = {"tasks": tasks, "left_out": [t for t in data["tasks"] if t not in tasks], "reps": reps,
-              "seed": seed, "iqm": {}, "poi": {}, "claims": [], "norm": {}}
+              "seed": seed, "methods": methods, "iqm": {}, "poi": {}, "claims": [], "norm": {}}
     if not tasks:
         return result
     paper = paper_table()
@@ -141,23 +143,25 @@ def aggregates(data, at, random: dict, reps: int = 50_000, seed: int = 0) -> dic
         result["norm"][t] = (float(np.mean(random[t])), max(paper[(col, t, m)][0] for m in PAPER_METHODS), col)
     low, high = (np.array([result["norm"][t][i] for t in tasks]) for i in (0, 1))
     scores = {m: stats.normalize([[table[t][m]["scores"][s] for t in tasks] for s in data["seeds"]], low, high)
-              for m in PAPER_METHODS}
-    for m in PAPER_METHODS:
+              for m in methods}
+    for m in methods:
         result["iqm"][m] = stats.stratified_bootstrap(scores[m], reps=reps, seed=seed)
-    for x in PAPER_METHODS:
-        for y in PAPER_METHODS:
-            if x != y:
-                result["poi"][(x, y)] = stats.probability_of_improvement(scores[x], scores[y], reps=reps, seed=seed)
-    too_few = stats.separable_by_chance(n, len(tasks))
+        for y in methods:
+            if y != m:
+                result["poi"][(m, y)] = stats.probability_of_improvement(scores[m], scores[y], reps=reps, seed=seed)
+    result["too_few"] = stats.separable_by_chance(n, len(tasks))
     for text, pairs in CLAIMS:
-        result["claims"].append({"claim": text, "verdict": verdict([result["poi"][p] for p in pairs], too_few),
-                                 "evidence": [(x, y, *result["poi"][(x, y)]) for x, y in pairs]})
-    result["too_few"] = too_few
+        evidence = [(x, y, result["poi"].get((x, y))) for x, y in pairs]
+        result["claims"].append({"claim": text, "evidence": evidence,
+                                 "verdict": verdict([e[2] for e in evidence], result["too_few"])})
     return result
 
 
 def ahead(interval) -> str:
-    """'ahead' if the whole interval of P(X > Y) is above 1/2, 'behind' if below, else 'undecided'."""
+    """'ahead' if the whole interval of P(X > Y) is above 1/2, 'behind' if below, else
+    'undecided' ('no runs' where a method was not run)."""
+    if interval is None:
+        return "no runs"
     _, lo, hi = interval
     return "ahead" if lo > 0.5 else "behind" if hi < 0.5 else "undecided"
 
@@ -261,21 +265,24 @@ def write_aggregates(data, aggs: dict, out: Path) -> None:
         md += [head, ""]
         cl += [head, ""]
         if not a["tasks"]:
-            msg = (f"No task has all five methods with all {n} seeds here; nothing to aggregate "
+            msg = (f"No task has every method of the sweep ({', '.join(a['methods'])}) with all {n} seeds "
+                   f"here; nothing to aggregate "
                    f"(left out: {', '.join(a['left_out'])}).")
             md += [msg, ""]
             cl += [msg, ""]
             continue
+        absent = [m for m in PAPER_METHODS if m not in a["methods"]]
         used = (f"Tasks: {', '.join(a['tasks'])} ({n} seeds each)" +
                 (f"; left out (a method lacks a seed): {', '.join(a['left_out'])}" if a["left_out"] else "") +
+                (f"; methods never run: {', '.join(absent)}" if absent else "") +
                 f". Bootstrap: {a['reps']} resamples, seed {a['seed']}.")
         md += [used, "", "| task | random (0) | paper best (1) |", "|---|---|---|"]
         md += [f"| {t} | {lo:.1f} | {hi:.1f} ({col}) |" for t, (lo, hi, col) in a["norm"].items()]
+        ms = a["methods"]
         md += ["", "| method | IQM of normalised score |", "|---|---|"]
-        md += [f"| {m} | {_iv(a['iqm'][m])} |" for m in PAPER_METHODS]
-        md += ["", "P(row > column):", "", "| | " + " | ".join(PAPER_METHODS) + " |", "|---" * 6 + "|"]
-        md += [f"| {x} | " + " | ".join("" if x == y else _iv(a["poi"][(x, y)]) for y in PAPER_METHODS) + " |"
-               for x in PAPER_METHODS]
+        md += [f"| {m} | {_iv(a['iqm'][m])} |" for m in ms]
+        md += ["", "P(row > column):", "", "| | " + " | ".join(ms) + " |", "|---" * (len(ms) + 1) + "|"]
+        md += [f"| {x} | " + " | ".join("" if x == y else _iv(a["poi"][(x, y)]) for y in ms) + " |" for x in ms]
         md.append("")
         cl += [used, ""]
         if a["too_few"]:
@@ -285,7 +292,8 @@ def write_aggregates(data, aggs: dict, out: Path) -> None:
                    f"separated runs gives the interval [1, 1]. More seeds or tasks are needed.", ""]
         for c in a["claims"]:
             cl += [f"- **{c['verdict']}**: {c['claim']}."]
-            cl += [f"  - P({x} > {y}) = {_iv((p, lo, hi))}: {ahead((p, lo, hi))}" for x, y, p, lo, hi in c["evidence"]]
+            cl += [f"  - P({x} > {y}) = {_iv(iv)}: {ahead(iv)}" if iv else f"  - {x} vs {y}: {x if x not in a['methods'] else y} "
+                   f"was not run" for x, y, iv in c["evidence"]]
         cl.append("")
     (out / "aggregates.md").write_text("\n".join(md))
     (out / "claims.md").write_text("\n".join(cl))

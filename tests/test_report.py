@@ -153,11 +153,11 @@ def test_a_claim_flips_when_its_interval_crosses(tmp_path):
     grid(tmp_path / "a", {"rad": [900, 910, 920, 930], **vit})
     claims = report.make_report(tmp_path / "a", reps=2000, random=RANDOM)["aggregates"][None]["claims"]
     assert claims[0]["verdict"] == "supported"
-    assert claims[0]["evidence"][0] == ("rad", "vit", 1.0, 1.0, 1.0)
+    assert claims[0]["evidence"][0] == ("rad", "vit", (1.0, 1.0, 1.0))
     grid(tmp_path / "b", {"rad": [900, 910, 920, 930], **vit, "vit-mae": [890, 905, 915, 940]})
     claims = report.make_report(tmp_path / "b", reps=2000, random=RANDOM)["aggregates"][None]["claims"]
     assert claims[0]["verdict"] == "cannot decide"
-    _, _, p, lo, hi = claims[0]["evidence"][1]
+    _, _, (p, lo, hi) = claims[0]["evidence"][1]
     assert lo < 0.5 < hi
     grid(tmp_path / "c", {"rad": [900, 910, 920, 930], **vit, "vit-mae": [990, 991, 992, 993]})
     claims = report.make_report(tmp_path / "c", reps=2000, random=RANDOM)["aggregates"][None]["claims"]
@@ -171,6 +171,18 @@ def test_two_seeds_on_one_task_cannot_decide_even_when_separated(tmp_path):
     assert agg["poi"][("rad", "vit")] == (1.0, 1.0, 1.0) and agg["too_few"]
     assert [c["verdict"] for c in agg["claims"]] == ["cannot decide"] * 3
     assert "Too few runs" in (tmp_path / "claims.md").read_text()
+
+
+def test_methods_never_run_are_left_out_and_their_claims_undecided(tmp_path):
+    grid(tmp_path, {"rad": [900, 910, 920, 930], "vit": [100, 110, 120, 130]})
+    agg = report.make_report(tmp_path, reps=500, random=RANDOM)["aggregates"][None]
+    assert agg["methods"] == ["rad", "vit"] and agg["tasks"] == [TASK] and not agg["too_few"]
+    assert agg["poi"][("rad", "vit")] == (1.0, 1.0, 1.0) and set(agg["iqm"]) == {"rad", "vit"}
+    assert [c["verdict"] for c in agg["claims"]] == ["cannot decide"] * 3
+    text = (tmp_path / "claims.md").read_text()
+    assert "P(rad > vit) = 1.00 [1.00, 1.00]: ahead" in text and "rad vs vit-mae: vit-mae was not run" in text
+    assert "methods never run: vit-mae, vit-data2vec, vit-contrastive" in text
+    assert "missing" in (tmp_path / "table.md").read_text()
 
 
 def test_report_cli_writes_every_file(tmp_path):
