@@ -272,7 +272,7 @@ def write_aggregates(data, aggs: dict, out: Path) -> None:
             cl += [msg, ""]
             continue
         absent = [m for m in PAPER_METHODS if m not in a["methods"]]
-        used = (f"Tasks: {', '.join(a['tasks'])} ({n} seeds each)" +
+        used = (f"Tasks: {', '.join(a['tasks'])} ({n} seed{'s' * (n > 1)} each)" +
                 (f"; left out (a method lacks a seed): {', '.join(a['left_out'])}" if a["left_out"] else "") +
                 (f"; methods never run: {', '.join(absent)}" if absent else "") +
                 f". Bootstrap: {a['reps']} resamples, seed {a['seed']}.")
@@ -286,7 +286,7 @@ def write_aggregates(data, aggs: dict, out: Path) -> None:
         md.append("")
         cl += [used, ""]
         if a["too_few"]:
-            cl += [f"**Too few runs to decide anything:** with {n} seeds on {len(a['tasks'])} task(s), runs of "
+            cl += [f"**Too few runs to decide anything:** with {n} seed(s) on {len(a['tasks'])} task(s), runs of "
                    f"two equally good methods separate completely by chance alone with probability "
                    f"{math.comb(2 * n, n) ** -len(a['tasks']):.3f} (above 0.025), and a bootstrap of "
                    f"separated runs gives the interval [1, 1]. More seeds or tasks are needed.", ""]
