@@ -60,11 +60,11 @@ def find_runs(root) -> dict:
     return runs
 
 
-def score_at(run_dir, at: int | None, unit: str) -> tuple[float | None, int, str]:
-    """(score or None, the point asked, note). at=None: the end of the run's budget."""
-    if run_dir is None:
-        return None, at or 0, "missing"
-    run = load_run(run_dir)
+def score_at(run, at: int | None, unit: str) -> tuple[float | None, int | None, str]:
+    """(score or None, the point asked, note) of a loaded run (None: missing).
+    at=None: the end of the run's budget."""
+    if run is None:
+        return None, at, "missing"
     repeat = run.config["action_repeat"] or ACTION_REPEAT.get(run.config["task"], 2)
     target = at if at is not None else run.config["steps"] * (repeat if unit == "frame" else 1)
     row = next((r for r in run.eval if r[unit] >= target), None)
@@ -75,12 +75,13 @@ def score_at(run_dir, at: int | None, unit: str) -> tuple[float | None, int, str
 
 def collect(root, ats, unit: str = "step") -> dict:
     """{'seeds', 'tasks', 'budgets', 'configs', 'tables': {at: {task: {method: cell}}}};
-    a cell is {'scores': {seed: score}, 'absent': {seed: note}, 'at': point}."""
-    runs = find_runs(root)
+    a cell is {'scores': {seed: score}, 'absent': {seed: note}, 'at': point}; 'runs': {(task,
+    method, seed): Run or None}."""
+    runs = {k: d and load_run(d) for k, d in find_runs(root).items()}
     seeds = sorted({s for _, _, s in runs})
     order = list(dict.fromkeys(t for _, t, _ in paper_table()))  # Table I's row order
     tasks = sorted({t for t, _, _ in runs}, key=lambda t: (order.index(t) if t in order else len(order), t))
-    configs = {k: json.loads((d / "config.json").read_text()) for k, d in runs.items() if d is not None}
+    configs = {k: r.config for k, r in runs.items() if r is not None}
     tables = {}
     for at in ats:
         tables[at] = {t: {m: {"scores": {}, "absent": {}, "at": at} for m in PAPER_METHODS} for t in tasks}
@@ -89,14 +90,14 @@ def collect(root, ats, unit: str = "step") -> dict:
                 cell = tables[at][t][m]
                 for s in seeds:
                     value, target, note = score_at(runs.get((t, m, s)), at, unit)
-                    if runs.get((t, m, s)) is not None:
-                        cell["at"] = target
+                    cell["at"] = target if target is not None else cell["at"]
                     if value is None:
                         cell["absent"][s] = note
                     else:
                         cell["scores"][s] = value
     methods = [m for m in PAPER_METHODS if any(k[1] == m for k in runs)]
-    return {"seeds": seeds, "tasks": tasks, "methods": methods, "configs": configs, "tables": tables, "unit": unit,
+    return {"seeds": seeds, "tasks": tasks, "methods": methods, "runs": runs, "configs": configs,
+            "tables": tables, "unit": unit,
             "budgets": sorted({c["budget"] for c in configs.values()})}
 
 
@@ -299,7 +300,7 @@ def write_aggregates(data, aggs: dict, out: Path) -> None:
     (out / "claims.md").write_text("\n".join(cl))
 
 
-def plot_curves(root, data, random: dict, out=None):
+def plot_curves(data, random: dict, out=None):
     """The paper's Fig. 4 layout: a panel per task, a line per method (mean over seeds, band
     +-1 std), uniformly random actions as a grey line and band."""
     import matplotlib
@@ -307,7 +308,7 @@ def plot_curves(root, data, random: dict, out=None):
         matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    runs, unit, n = find_runs(root), data["unit"], len(data["seeds"])
+    unit, n = data["unit"], len(data["seeds"])
     cols = min(3, len(data["tasks"]))
     rows = -(-len(data["tasks"]) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.2 * cols, 3.2 * rows), squeeze=False)
@@ -316,7 +317,7 @@ def plot_curves(root, data, random: dict, out=None):
         ax.axhline(r.mean(), color="grey", ls="--", lw=1, label="random actions")
         ax.axhspan(r.mean() - r.std(), r.mean() + r.std(), color="grey", alpha=0.15)
         for m in PAPER_METHODS:
-            evals = [load_run(d).eval for (t, mm, _), d in runs.items() if t == task and mm == m and d]
+            evals = [r.eval for (t, mm, _), r in data["runs"].items() if t == task and mm == m and r]
             if not evals:
                 continue
             common = sorted(set.intersection(*({e[unit] for e in ev} for ev in evals)))
@@ -358,7 +359,7 @@ def make_report(root, ats=(None,), unit: str = "step", out=None, reps: int = 50_
     data["aggregates"] = {at: aggregates(data, at, random, reps, seed) for at in data["tables"]}
     write_tables(data, out)
     write_aggregates(data, data["aggregates"], out)
-    plot_curves(root, data, random, out / "curves.png")
+    plot_curves(data, random, out / "curves.png")
     return data
 
 
