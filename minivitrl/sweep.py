@@ -74,7 +74,8 @@ def run_state(cfg: Config) -> tuple[str, str]:
     run_dir = Path(cfg.out)
     if not (run_dir / "config.json").exists():
         return "new", ""
-    have = json.loads((run_dir / "config.json").read_text())
+    have = {**Config().to_dict(), **json.loads((run_dir / "config.json").read_text())}  # a field
+    # added to Config after the run started counts as its default
     diff = [f"{k}={have.get(k)!r} there, {v!r} asked" for k, v in cfg.to_dict().items()
             if k not in IGNORED and have.get(k) != v]
     if diff:

@@ -61,6 +61,11 @@ def test_run_state_reads_the_run_folder(tmp_path):
     assert sweep.run_state(cfg) == ("resume", "from step 125")
     write_run(cfg, evals=[0, 125, cfg.steps], checkpoint=True, device="cpu", budget="other", out="/x")
     assert sweep.run_state(cfg) == ("done", f"step {cfg.steps}")  # device, budget name, out: ignored
+    d = write_run(cfg, evals=[0, 125, cfg.steps], checkpoint=True)
+    config = json.loads((d / "config.json").read_text())
+    del config["d2v_target"]  # a field added to Config after the run started: its default
+    (d / "config.json").write_text(json.dumps(config))
+    assert sweep.run_state(cfg)[0] == "done"
     write_run(cfg, evals=[0, 125, cfg.steps], checkpoint=True, steps=cfg.steps + 1)
     state, detail = sweep.run_state(cfg)
     assert state == "blocked" and f"steps={cfg.steps + 1} there, {cfg.steps} asked" in detail
