@@ -240,6 +240,8 @@ def _wait_ray(ray, todo, tracker, threads: int, gpus: float) -> None:
 def run_sweep(cfgs: list[Config], workers: int = 1, threads: int | None = None, launcher: str = "local",
               address: str | None = None, gpus: float = 0.0, progress: bool = True) -> dict:
     """Run every config not yet done; returns {run name: its sweep.json entry}."""
+    if not cfgs:
+        return {}
     threads = threads or max(1, (os.cpu_count() or 1) // workers)
     states = {run_name(c): run_state(c) for c in cfgs}
     seen = {run_name(c): {"done": c.steps, "resume": (eval_steps(c.out) or [0])[-1]}.get(states[run_name(c)][0], 0)
