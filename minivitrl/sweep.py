@@ -5,10 +5,11 @@ Each run is `<out>/<task>-<method>-s<seed>/`, exactly the folder `train --out` w
 picked up. What to do with a run is read from its own files only:
   done      an evaluation at step >= its config's `steps`      -> skipped
   resume    a checkpoint.pt and not done                        -> train(resume=True)
-  new       no checkpoint yet (a log without one is restarted)  -> train from step 0
-A run whose config.json asks for something else than the sweep is not touched. A run that
-raises writes `<run>/error.txt` and is marked failed in `<out>/sweep.json`; the others go
-on, and the next sweep retries it. Workers are spawned processes (EGL and fork do not mix:
+  new       nothing yet, or only the step-0 evaluation          -> train from step 0
+  blocked   its config.json asks for other settings than the sweep, or its log has steps
+            but no checkpoint to resume from                     -> left alone, failed
+A run that raises writes `<run>/error.txt` and is marked failed in `<out>/sweep.json`; the
+others go on, and the next sweep retries it. Workers are spawned processes (EGL and fork do not mix:
 docs/pitfalls.md) or Ray tasks, each with its share of the torch threads.
 """
 from __future__ import annotations
