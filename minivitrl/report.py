@@ -98,7 +98,8 @@ def collect(root, ats, unit: str = "step") -> dict:
     methods = [m for m in PAPER_METHODS if any(k[1] == m for k in runs)]
     return {"seeds": seeds, "tasks": tasks, "methods": methods, "runs": runs, "configs": configs,
             "tables": tables, "unit": unit,
-            "budgets": sorted({c["budget"] for c in configs.values()})}
+            "budgets": sorted({f"{c['budget']} ({c['steps']:,} agent steps, batch {c['batch_size']})"
+                               for c in configs.values()})}
 
 
 def mean_std(cell) -> tuple[float | None, float | None]:
@@ -211,7 +212,7 @@ def _caption(data) -> str:
 
 def write_tables(data, out: Path) -> None:
     paper, n = paper_table(), len(data["seeds"])
-    md, tex = [f"# Table I, reproduced: {', '.join(data['budgets'])}", "", _caption(data), ""], []
+    md, tex = ["# Table I, reproduced at a reduced budget", "", _caption(data), ""], []
     rows = []
     for at, table in data["tables"].items():
         md += [f"## at {_label(data, at)}", "", "| task | at | " + " | ".join(PAPER_METHODS) + " |",
@@ -228,7 +229,7 @@ def write_tables(data, out: Path) -> None:
             tex.append(f"{task} & " + " & ".join(_cell_text(row[m], n, pp[m], m == b, m == i, tex=True)
                                                  for m in PAPER_METHODS) + " \\\\")
             line = {"at": row_at(row), "unit": data["unit"], "task": task, "seeds": n,
-                    "budget": "+".join(data["budgets"])}
+                    "budget": "; ".join(data["budgets"])}
             for m in PAPER_METHODS:
                 mean, std = mean_std(row[m])
                 line.update({f"{m}_mean": mean, f"{m}_std": std, f"{m}_n": len(row[m]["scores"]),
