@@ -142,8 +142,8 @@ class _Tracker:
         self.path, self.cfgs, self.seen = out / "sweep.json", {run_name(c): c for c in cfgs}, seen
         self.started: dict[str, float] = {}
         old = json.loads(self.path.read_text())["runs"] if self.path.exists() else {}
-        self.runs = {**old, **{n: {"method": c.method, "task": c.task, "seed": c.seed, "state": "left"}
-                               for n, c in self.cfgs.items()}}
+        self.runs = {**old, **{n: {**old.get(n, {}), "method": c.method, "task": c.task, "seed": c.seed,
+                                   "state": "left"} for n, c in self.cfgs.items()}}  # keeps "seconds"
         self.bar = tqdm(total=sum(c.steps for c in cfgs), initial=sum(seen.values()), unit="step",
                         disable=not progress, desc="sweep", dynamic_ncols=True)
 
