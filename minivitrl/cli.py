@@ -1,4 +1,4 @@
-"""`python -m minivitrl train | plot | bench | tasks` (see README).
+"""`python -m minivitrl train | sweep | report | plot | bench | tasks` (see README).
 
 Every expected failure is one line on stderr and exit status 2: argparse's usage errors,
 and any MinivitrlError (bad input, a bad or foreign run folder, a corrupt checkpoint, an
@@ -23,10 +23,12 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"minivitrl: error: {message} (see {self.prog} --help)\n")
 
 
-def add_config_flags(parser: argparse.ArgumentParser) -> None:
-    """One flag per Config field (`--batch-size` for batch_size); each defaults to None, so
-    a command can tell the flags that were given from those that were not."""
+def add_config_flags(parser: argparse.ArgumentParser, exclude=()) -> None:
+    """One flag per Config field (`--batch-size` for batch_size) but `exclude`; each defaults
+    to None, so a command can tell the flags that were given from those that were not."""
     for f in dataclasses.fields(Config):
+        if f.name in exclude:
+            continue
         default = "from --budget" if f.name in BUDGET_FIELDS else repr(f.default)
         if f.name == "budget":
             default = "$MINIVITRL_BUDGET or lesson"
@@ -43,6 +45,11 @@ def _train_parser(sub) -> None:
                         ", ".join("--" + f.replace("_", "-") for f in RESUMABLE_FIELDS))
     p.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     add_config_flags(p)
+
+
+def config_overrides(args, exclude=()) -> dict:
+    """The Config fields of parsed `args` (None = not given), but `exclude`."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name not in exclude}
 
 
 def _fail(message: str) -> int:
@@ -93,8 +100,12 @@ def main(argv=None) -> int:
     parser = _Parser(prog="python -m minivitrl", description=(
         "minivitrl: SAC from pixels (RAD and ViT encoders, MAE/Data2Vec/contrastive "
         "auxiliary losses) on DeepMind Control."))
-    sub = parser.add_subparsers(dest="command", metavar="{train,plot,bench,tasks}")
+    sub = parser.add_subparsers(dest="command", metavar="{train,sweep,report,plot,bench,tasks}")
     _train_parser(sub)
+    from .report import add_report_parser
+    from .sweep import add_sweep_parser
+    add_sweep_parser(sub)
+    add_report_parser(sub)
     p = sub.add_parser("plot", help="learning curves of one or more run folders -> PNG")
     p.add_argument("runs", nargs="+", help="run folders")
     p.add_argument("--out", help="PNG path (default: FIRST_RUN/curve.png)")
@@ -107,6 +118,6 @@ def main(argv=None) -> int:
         parser.print_help()
         return 0
     try:
-        return {"train": _train, "plot": _plot, "bench": lambda a: a.func(a), "tasks": _tasks}[args.command](args)
+        return {"train": _train, "plot": _plot, "tasks": _tasks}.get(args.command, lambda a: a.func(a))(args)
     except MinivitrlError as exc:
         return _fail(str(exc))
