@@ -30,7 +30,8 @@ def fake_run(root, method, seed, evals, task=TASK, steps=200):
         w = csv.DictWriter(f, COLUMNS)
         w.writeheader()
         for step, mean in evals.items():
-            w.writerow({"kind": "eval", "step": step, "frame": step * 8, "eval_mean": mean, "eval_std": 0})
+            w.writerow({"kind": "eval", "step": step, "frame": step * 8, "episode": 0, "eval_mean": mean,
+                        "eval_std": 0})
     return d
 
 
