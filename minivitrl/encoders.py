@@ -36,6 +36,16 @@ def projection(in_dim: int, feature_dim: int) -> nn.Sequential:
     return head
 
 
+def conv_sides(image_size: int, layers: int = 4) -> list[int]:
+    """The side of the feature map after each of the CNN's 3x3 convolutions, no padding,
+    stride 2 then 1 (lesson 03): n' = floor((n - 3) / stride) + 1, e.g. 84 -> [41, 39, 37, 35]."""
+    sides, n = [], image_size
+    for stride in [2] + [1] * (layers - 1):
+        n = (n - 3) // stride + 1
+        sides.append(n)
+    return sides
+
+
 class Encoder(nn.Module):
     """What CNN and ViT share: `fc` + `ln` on top of a `forward_trunk` of `trunk_dim` values."""
 
@@ -64,8 +74,7 @@ class CNNEncoder(Encoder):
         convs = [nn.Conv2d(in_channels, filters, 3, stride=2)]
         convs += [nn.Conv2d(filters, filters, 3, stride=1) for _ in range(layers - 1)]
         self.convs = nn.ModuleList(convs)
-        side = (image_size - 3) // 2 + 1 - 2 * (layers - 1)
-        self.trunk_dim = filters * side * side
+        self.trunk_dim = filters * conv_sides(image_size, layers)[-1] ** 2
         self.fc = nn.Linear(self.trunk_dim, feature_dim)
         self.ln = nn.LayerNorm(feature_dim)
         self.feature_dim = feature_dim

@@ -86,6 +86,34 @@ def check_task(task: str) -> None:
                          f"or any dm_control suite domain-task (see `python -m minivitrl tasks`)")
 
 
+def repeat_step(env, action, repeat: int):
+    """Step a raw dm_control env up to `repeat` frames with one action (lesson 01).
+
+    -> (reward summed over the frames, the last time step, frames stepped). The loop stops at
+    the episode's last frame: stepping a finished dm_control env silently starts a new
+    episode, so the last agent step of an episode can hold fewer than `repeat` frames.
+    """
+    reward, frames = 0.0, 0
+    for _ in range(repeat):
+        time_step = env.step(action)
+        reward += time_step.reward
+        frames += 1
+        if time_step.last():
+            break
+    return reward, time_step, frames
+
+
+def done_flags(time_step) -> tuple[bool, bool]:
+    """(terminated, truncated) of a dm_control time step (lesson 01).
+
+    terminated: the last step of an episode that reached a terminal state (discount 0): the
+    critic's target must not bootstrap. truncated: the last step for any other reason, in DMC
+    the 1000-frame time limit (discount 1): the task would go on, so the target bootstraps.
+    """
+    terminated = bool(time_step.last() and time_step.discount == 0.0)
+    return terminated, bool(time_step.last() and not terminated)
+
+
 class DMCEnv:
     """A dm_control suite task as a pixel (or state) environment with action repeat.
 
@@ -158,15 +186,8 @@ class DMCEnv:
         """Apply `action` (in [-1, 1]^A) for `action_repeat` frames; rewards are summed."""
         action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
         action = self._low + (action + 1.0) * 0.5 * (self._high - self._low)
-        reward, frames = 0.0, 0
-        for _ in range(self.action_repeat):
-            time_step = self._env.step(action)
-            reward += time_step.reward or 0.0
-            frames += 1
-            if time_step.last():
-                break
-        terminated = bool(time_step.last() and time_step.discount == 0.0)
-        truncated = bool(time_step.last() and not terminated)
+        reward, time_step, frames = repeat_step(self._env, action, self.action_repeat)
+        terminated, truncated = done_flags(time_step)
         return self._observe(time_step), reward, terminated, truncated, {"frames": frames}
 
     def random_state(self):

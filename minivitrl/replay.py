@@ -25,6 +25,29 @@ class Batch:
     not_done: torch.Tensor   # (B, 1): 0 only where the episode *terminated*; 1 on truncation
 
 
+def stack_indices(slots: torch.Tensor, step_in_episode: torch.Tensor, frame_stack: int,
+                  capacity: int) -> torch.Tensor:
+    """(B, frame_stack + 1) slots of frames t-frame_stack..t for each slot j at step t of its
+    episode, oldest first (lesson 02): j - min(b, t) for b = frame_stack..0, so a stack is
+    clamped at its episode's reset frame, wrapped around the ring (mod capacity).
+    `obs` is the first frame_stack of them, `next_obs` the last frame_stack."""
+    back = torch.arange(frame_stack, -1, -1, device=slots.device)          # frame_stack..0
+    back = torch.minimum(back[None, :], step_in_episode[slots][:, None])   # clamp at the reset
+    return (slots[:, None] - back) % capacity
+
+
+def valid_slots(step_in_episode: torch.Tensor, size: int, ptr: int, capacity: int,
+                frame_stack: int) -> torch.Tensor:
+    """The slots that end a transition, as a 1-D LongTensor (lesson 02): slots below `size`
+    that are not a reset frame (step_in_episode > 0) and, once the ring is full, not the
+    `frame_stack` oldest slots ptr, ptr+1, ... (mod capacity), whose stacks would reach back
+    into slots the newest data has overwritten."""
+    ok = step_in_episode[:size] > 0
+    if size == capacity:
+        ok[(ptr + torch.arange(frame_stack)) % capacity] = False
+    return torch.nonzero(ok).squeeze(1)
+
+
 def available_memory() -> int | None:
     """Bytes the OS can still give us (Linux MemAvailable), or None where unknown."""
     try:
@@ -78,7 +101,7 @@ class ReplayBuffer:
 
     def __len__(self) -> int:
         """Number of transitions that can be sampled now."""
-        return int(self._valid_slots().numel())
+        return int(self.valid_slots().numel())
 
     def _newest_frame(self, obs) -> torch.Tensor:
         obs = torch.as_tensor(obs)
@@ -103,23 +126,17 @@ class ReplayBuffer:
         if terminated or truncated:
             self._episode_open = False
 
-    def _valid_slots(self) -> torch.Tensor:
-        ok = self.step_in_episode[: self.size] > 0
-        if self.size == self.capacity:
-            # The `frame_stack` oldest slots may reach back (j-1..j-3) into the newest data.
-            oldest = (self.ptr + torch.arange(self.frame_stack)) % self.capacity
-            ok[oldest] = False
-        return torch.nonzero(ok).squeeze(1)
+    def valid_slots(self) -> torch.Tensor:
+        """The slots a transition can be sampled from now (`valid_slots`)."""
+        return valid_slots(self.step_in_episode, self.size, self.ptr, self.capacity, self.frame_stack)
 
     def stack_indices(self, slots: torch.Tensor) -> torch.Tensor:
-        """(B, stack+1) slot indices of frames t-stack..t, clamped at the episode's start."""
-        back = torch.arange(self.frame_stack, -1, -1)                       # stack..0
-        back = torch.minimum(back[None, :], self.step_in_episode[slots][:, None])
-        return (slots[:, None] - back) % self.capacity
+        """(B, frame_stack + 1) slots of the frames of each transition (`stack_indices`)."""
+        return stack_indices(slots, self.step_in_episode, self.frame_stack, self.capacity)
 
     def sample(self, batch_size: int, generator: torch.Generator | None = None,
                device: str | torch.device = "cpu") -> Batch:
-        valid = self._valid_slots()
+        valid = self.valid_slots()
         if valid.numel() == 0:
             raise ValueError("the replay buffer holds no transition yet; add some before sampling")
         slots = valid[torch.randint(valid.numel(), (batch_size,), generator=generator)]

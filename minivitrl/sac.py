@@ -25,7 +25,64 @@ from torch import nn
 
 from .augment import center_crop, random_crop
 from .config import Config
-from .utils import mlp, orthogonal_init, pick_device, resolve_precision, soft_update_params
+from .utils import mlp, orthogonal_init, pick_device, resolve_precision, soft_update
+
+
+def tanh_gaussian(mu: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):
+    """A reparameterised tanh-Gaussian sample and its log-probability (lesson 04).
+
+    u = mu + exp(log_std) * noise, action = tanh(u), and (SAC paper, appendix C, Eq. 21)
+    log pi = sum over action dims of log N(u; mu, std) - log(1 - tanh(u)^2), shape (B, 1);
+    the 1e-6 of SAC-AE keeps the log finite where tanh(u) rounds to +-1.
+    """
+    u = mu + noise * log_std.exp()
+    action = torch.tanh(u)
+    log_normal = -0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_prob = log_normal.sum(-1, keepdim=True) - torch.log(1 - action.pow(2) + 1e-6).sum(-1, keepdim=True)
+    return action, log_prob
+
+
+def sac_target(reward, not_done, next_q1, next_q2, next_log_prob, alpha, discount: float):
+    """The soft clipped double-Q target (lesson 04), (B, 1):
+    y = r + discount * not_done * (min(Q'_1, Q'_2)(s', a') - alpha * log pi(a'|s'))."""
+    return reward + discount * not_done * (torch.min(next_q1, next_q2) - alpha * next_log_prob)
+
+
+def actor_loss(log_prob, q1, q2, alpha: torch.Tensor) -> torch.Tensor:
+    """mean(alpha * log pi(a|s) - min(Q_1, Q_2)(s, a)), a ~ pi (lesson 04): high Q, high
+    entropy. alpha is detached: this loss trains the policy, never the temperature."""
+    return (alpha.detach() * log_prob - torch.min(q1, q2)).mean()
+
+
+def alpha_loss(log_alpha: torch.Tensor, log_prob, target_entropy: float) -> torch.Tensor:
+    """mean(-alpha * (log pi + target_entropy)), alpha = exp(log_alpha) (lesson 04): its
+    gradient raises alpha while the entropy -log pi is below the target and lowers it above.
+    log pi is detached: this loss trains the temperature, never the policy."""
+    return (log_alpha.exp() * (-log_prob - target_entropy).detach()).mean()
+
+
+def optimizer_params(agent: "SACAgent") -> dict:
+    """Which optimiser owns which parameters (lesson 05), {name: [parameters]}.
+
+    critic: the Q-networks and the encoder (trunk and its projection): the critic's loss is
+    what trains the encoder. actor: the policy MLP and the actor's own projection; it reads
+    the trunk detached, so the encoder is not here (SAC-AE, RAD). alpha: log alpha.
+    aux (lesson 07): the encoder again, and the auxiliary head. The EMA targets are in none.
+    """
+    params = {"critic": [*agent.critic.parameters(), *agent.encoder.parameters()],
+              "actor": [*agent.actor.parameters(), *agent.actor_projection.parameters()],
+              "alpha": [agent.log_alpha]}
+    if agent.aux is not None:
+        params["aux"] = [*agent.encoder.parameters(), *agent.aux.parameters()]
+    return params
+
+
+def crop_pair(obs: torch.Tensor, next_obs: torch.Tensor, size: int = 84,
+              generator: torch.Generator | None = None):
+    """RAD's augmentation of a replay batch (lesson 05): obs and next_obs each get their own
+    random crop, drawn independently per sample, so Q(s, a) and its target see different
+    shifts of the scene (RAD sec. 4; DrQ's "K=1, M=1")."""
+    return random_crop(obs, size, generator), random_crop(next_obs, size, generator)
 
 
 def adam(params, lr: float, betas=(0.9, 0.999)) -> torch.optim.Adam:
@@ -35,29 +92,28 @@ def adam(params, lr: float, betas=(0.9, 0.999)) -> torch.optim.Adam:
 
 
 class Actor(nn.Module):
-    """Tanh-squashed Gaussian policy; log-std squashed into [log_std_min, log_std_max]."""
+    """Tanh-squashed Gaussian policy: an MLP gives the mean and log-std of u, a = tanh(u)."""
 
     def __init__(self, feature_dim: int, action_dim: int, hidden_dim: int,
                  log_std_min: float = -10.0, log_std_max: float = 2.0):
         super().__init__()
-        self.trunk = mlp(feature_dim, hidden_dim, 2 * action_dim)
+        self.mlp = mlp(feature_dim, hidden_dim, 2 * action_dim)
         self.log_std_min, self.log_std_max = log_std_min, log_std_max
         self.apply(orthogonal_init)
 
+    def gaussian(self, h: torch.Tensor):
+        """-> (mu, log_std), the log-std squashed smoothly into [log_std_min, log_std_max]
+        by a tanh (SAC-AE): no clipping, so its gradient never vanishes at a bound."""
+        mu, raw = self.mlp(h).chunk(2, dim=-1)
+        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (torch.tanh(raw) + 1)
+        return mu, log_std
+
     def forward(self, h: torch.Tensor, deterministic: bool = False):
         """-> (action in [-1, 1], log pi(action) or None when deterministic)."""
-        mu, log_std = self.trunk(h).chunk(2, dim=-1)
+        mu, log_std = self.gaussian(h)
         if deterministic:
             return torch.tanh(mu), None
-        log_std = torch.tanh(log_std)
-        log_std = self.log_std_min + 0.5 * (self.log_std_max - self.log_std_min) * (log_std + 1)
-        noise = torch.randn_like(mu)
-        u = mu + noise * log_std.exp()
-        action = torch.tanh(u)
-        # log N(u; mu, std) minus the log-Jacobian of tanh (SAC paper, appendix C).
-        log_prob = (-0.5 * noise.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1, keepdim=True)
-        log_prob = log_prob - torch.log(1 - action.pow(2) + 1e-6).sum(-1, keepdim=True)
-        return action, log_prob
+        return tanh_gaussian(mu, log_std, torch.randn_like(mu))
 
 
 class Critic(nn.Module):
@@ -98,12 +154,11 @@ class SACAgent(nn.Module):
         self.bf16 = resolve_precision(cfg.precision, self.device,
                                       getattr(encoder, "prefers_bf16", False)) == "bf16"
         # The encoder learns from the critic (and the auxiliary loss); never from the actor.
-        self.critic_opt = adam([*self.critic.parameters(), *self.encoder.parameters()], cfg.lr)
-        self.actor_opt = adam([*self.actor.parameters(), *self.actor_projection.parameters()], cfg.lr)
-        self.alpha_opt = adam([self.log_alpha], cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
-        self.aux_opt = None
-        if aux is not None:
-            self.aux_opt = adam([*self.encoder.parameters(), *aux.parameters()], cfg.lr)
+        params = optimizer_params(self)
+        self.critic_opt = adam(params["critic"], cfg.lr)
+        self.actor_opt = adam(params["actor"], cfg.lr)
+        self.alpha_opt = adam(params["alpha"], cfg.alpha_lr, betas=(cfg.alpha_beta, 0.999))
+        self.aux_opt = adam(params["aux"], cfg.lr) if aux is not None else None
 
     @property
     def alpha(self) -> torch.Tensor:
@@ -136,9 +191,6 @@ class SACAgent(nn.Module):
         """pi(. | g(s)) from the trunk: the actor's own projection, then the Gaussian head."""
         return self.actor(self.project(self.actor_projection, trunk), deterministic=deterministic)
 
-    def crop(self, obs: torch.Tensor) -> torch.Tensor:
-        return random_crop(obs, self.cfg.crop_size) if self.pixels else obs
-
     @torch.no_grad()
     def act(self, obs, deterministic: bool = False):
         """One observation (numpy or tensor, uncropped) -> action as a numpy array."""
@@ -149,15 +201,14 @@ class SACAgent(nn.Module):
         return action[0].cpu().numpy()
 
     def update_critic(self, obs, action, reward, next_obs, not_done):
-        with torch.no_grad():
+        with torch.no_grad():  # y is a regression target: a' ~ pi(g(s')), Q' on f'(s')
             next_action, next_log_prob = self.policy(self.trunk(self.encoder, next_obs))
-            tq1, tq2 = self.critic_target(self.encode(self.encoder_target, next_obs), next_action)
-            target_v = torch.min(tq1, tq2) - self.alpha.detach() * next_log_prob
-            target_q = reward + not_done * self.cfg.discount * target_v
+            next_q1, next_q2 = self.critic_target(self.encode(self.encoder_target, next_obs), next_action)
+            y = sac_target(reward, not_done, next_q1, next_q2, next_log_prob, self.alpha, self.cfg.discount)
         trunk = self.trunk(self.encoder, obs)
         h = self.project(self.encoder.project, trunk)
         q1, q2 = self.critic(h, action)
-        loss = F.mse_loss(q1, target_q) + F.mse_loss(q2, target_q)
+        loss = F.mse_loss(q1, y) + F.mse_loss(q2, y)
         self.critic_opt.zero_grad(set_to_none=True)
         loss.backward()
         self.critic_opt.step()
@@ -170,23 +221,22 @@ class SACAgent(nn.Module):
         self.critic.requires_grad_(False)  # dQ/da is needed, dQ/dweights is not: skip them
         try:
             q1, q2 = self.critic(h, action)
-            actor_loss = (self.alpha.detach() * log_prob - torch.min(q1, q2)).mean()
+            pi_loss = actor_loss(log_prob, q1, q2, self.alpha)
             self.actor_opt.zero_grad(set_to_none=True)
-            actor_loss.backward()
+            pi_loss.backward()
         finally:
             self.critic.requires_grad_(True)
         self.actor_opt.step()
-        # Raise alpha when the policy's entropy (-log pi) is below the target, lower it above.
-        alpha_loss = (self.alpha * (-log_prob - self.target_entropy).detach()).mean()
+        temperature_loss = alpha_loss(self.log_alpha, log_prob, self.target_entropy)
         self.alpha_opt.zero_grad(set_to_none=True)
-        alpha_loss.backward()
+        temperature_loss.backward()
         self.alpha_opt.step()
-        return {"actor_loss": actor_loss.item(), "alpha_loss": alpha_loss.item(),
+        return {"actor_loss": pi_loss.item(), "alpha_loss": temperature_loss.item(),
                 "entropy": -log_prob.mean().item()}
 
     def update_targets(self) -> None:
-        soft_update_params(self.critic, self.critic_target, self.cfg.critic_tau)
-        soft_update_params(self.encoder, self.encoder_target, self.cfg.encoder_tau)
+        soft_update(self.critic, self.critic_target, self.cfg.critic_tau)
+        soft_update(self.encoder, self.encoder_target, self.cfg.encoder_tau)
 
     def update_aux(self, obs: torch.Tensor, raw_obs: torch.Tensor) -> dict:
         with self.autocast():
@@ -199,7 +249,9 @@ class SACAgent(nn.Module):
 
     def update(self, batch, step: int) -> dict:
         """One full agent update on a replay batch; returns scalar metrics."""
-        obs, next_obs = self.crop(batch.obs), self.crop(batch.next_obs)
+        obs, next_obs = batch.obs, batch.next_obs
+        if self.pixels:
+            obs, next_obs = crop_pair(obs, next_obs, self.cfg.crop_size)
         # The actor reuses the critic pass's trunk and features, detached: this saves one
         # encoder forward per update (the encoder moved one Adam step since, as in DrQ).
         trunk, h, metrics = self.update_critic(obs, batch.action, batch.reward, next_obs,

@@ -8,15 +8,15 @@ import torch
 from torch import nn
 
 
-def soft_update_params(net: nn.Module, target: nn.Module, tau: float) -> None:
-    """Polyak average, target <- tau * online + (1 - tau) * target.
+def soft_update(net: nn.Module, target: nn.Module, tau: float) -> None:
+    """Polyak average in place, target <- tau * net + (1 - tau) * target (lesson 04).
 
     The paper's Eq. (EMA) writes the weights the other way round; every codebase it builds
     on (SAC-AE, RAD, CURL) uses this form, with tau = 0.01 critic and 0.05 encoder (NOTES 3).
+    No gradient: the target moves only by this average. One fused lerp over all tensors.
     """
     with torch.no_grad():
-        online = [p for p in net.parameters()]
-        targets = [p for p in target.parameters()]
+        online, targets = list(net.parameters()), list(target.parameters())
         if online:
             torch._foreach_lerp_(targets, online, tau)
 

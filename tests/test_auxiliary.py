@@ -179,7 +179,7 @@ def test_sac_update_moves_the_encoder_and_the_target_only_by_ema(name):
     # The auxiliary step on its own moves the encoder and leaves the target alone.
     enc1, tgt1 = _params(agent.encoder), _params(agent.encoder_target)
     batch = buf.sample(8)
-    agent.update_aux(agent.crop(batch.obs), batch.obs)
+    agent.update_aux(random_crop(batch.obs, agent.cfg.crop_size), batch.obs)
     assert any(not torch.equal(a, b) for a, b in zip(_params(agent.encoder), enc1))
     assert all(torch.equal(a, b) for a, b in zip(_params(agent.encoder_target), tgt1))
 

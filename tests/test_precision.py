@@ -69,7 +69,7 @@ def test_bf16_auxiliary_loss_and_gradients_match_fp32(method):
     losses, grads = {}, {}
     for p, agent in agents.items():
         torch.manual_seed(3)  # same masks and second crops
-        losses[p] = agent.update_aux(agent.crop(obs), obs)["aux_loss"]
+        losses[p] = agent.update_aux(mv.random_crop(obs, agent.cfg.crop_size), obs)["aux_loss"]
         grads[p] = torch.cat([q.grad.flatten() for q in agent.encoder.parameters() if q.grad is not None])
     assert abs(losses["bf16"] - losses["fp32"]) <= 0.05 * abs(losses["fp32"]) + 1e-3, losses
     cos = F.cosine_similarity(grads["bf16"], grads["fp32"], dim=0).item()

@@ -13,7 +13,7 @@ from minivitrl.config import make_config
 from minivitrl.encoders import CNNEncoder
 from minivitrl.replay import Batch
 from minivitrl.sac import Actor, SACAgent
-from minivitrl.utils import soft_update_params
+from minivitrl.utils import soft_update
 
 IMAGE, CROP, A, B = 40, 36, 2, 8  # small images keep every update fast
 
@@ -49,7 +49,7 @@ def all_changed(module, snap):
 
 def cropped(agent, batch):
     torch.manual_seed(1)
-    return agent.crop(batch.obs), agent.crop(batch.next_obs)
+    return sac.crop_pair(batch.obs, batch.next_obs, agent.cfg.crop_size)
 
 
 # --- who trains the encoder ----------------------------------------------------------------
@@ -134,17 +134,17 @@ def test_soft_update_formula():
     torch.manual_seed(0)
     online, target = nn.Sequential(nn.Linear(5, 7), nn.Linear(7, 3)), nn.Sequential(nn.Linear(5, 7), nn.Linear(7, 3))
     before = [p.detach().clone() for p in target.parameters()]
-    soft_update_params(online, target, 0.3)
+    soft_update(online, target, 0.3)
     for p_t, p_o, old in zip(target.parameters(), online.parameters(), before):
         torch.testing.assert_close(p_t, 0.3 * p_o + 0.7 * old, rtol=1e-6, atol=1e-7)
         assert not torch.equal(p_t, old)
-    soft_update_params(online, target, 1.0)
+    soft_update(online, target, 1.0)
     assert all(torch.equal(a, b) for a, b in zip(target.parameters(), online.parameters()))
     frozen = [p.detach().clone() for p in target.parameters()]
     with torch.no_grad():
         for p in online.parameters():
             p.add_(1.0)
-    soft_update_params(online, target, 0.0)
+    soft_update(online, target, 0.0)
     assert all(torch.equal(a, b) for a, b in zip(target.parameters(), frozen))
 
 
@@ -177,10 +177,10 @@ def test_actor_and_targets_update_every_second_step():
 # --- temperature -------------------------------------------------------------------------
 
 def _fixed_log_prob_actor(agent, monkeypatch, log_prob):
-    trunk = agent.actor.trunk
+    gaussian = agent.actor.gaussian
 
     def forward(h, deterministic=False):  # the mean action, with a log-probability we choose
-        action = torch.tanh(trunk(h).chunk(2, dim=-1)[0])
+        action = torch.tanh(gaussian(h)[0])
         return action, torch.full((h.shape[0], 1), float(log_prob))
     monkeypatch.setattr(agent.actor, "forward", forward)
 
@@ -208,7 +208,7 @@ def test_temperature_with_a_tiny_real_actor(raw_log_std, direction):
     """A real tanh-Gaussian actor whose std is pinned by its last bias: std ~ e^-10 has an
     entropy far below -|A| (alpha must rise); std = 1 is well above it (alpha must fall)."""
     agent = small_agent(action_dim=1)
-    last = agent.actor.trunk[-1]
+    last = agent.actor.mlp[-1]
     with torch.no_grad():
         last.weight.zero_()
         last.bias.copy_(torch.tensor([0.0, raw_log_std]))
@@ -272,8 +272,9 @@ def test_actor_log_prob_matches_torch_distributions(monkeypatch):
     action, log_prob = actor(h)
     assert action.shape == (72, 3) and log_prob.shape == (72, 1)
     with torch.no_grad():
-        mu, raw = actor.trunk(h).chunk(2, dim=-1)
-        log_std = -10 + 0.5 * (2 - -10) * (torch.tanh(raw) + 1)
+        mu, raw = actor.mlp(h).chunk(2, dim=-1)
+        log_std = -10 + 0.5 * (2 - -10) * (torch.tanh(raw) + 1)  # the squash, written out
+        torch.testing.assert_close(actor.gaussian(h), (mu, log_std))
         assert log_std.min() >= -10 and log_std.max() <= 2
         u = mu + noise * log_std.exp()
         normal = Normal(mu, log_std.exp())
@@ -297,7 +298,7 @@ def test_deterministic_action_is_tanh_of_the_mean():
     h = torch.randn(5, 10)
     action, log_prob = actor(h, deterministic=True)
     assert log_prob is None
-    torch.testing.assert_close(action, torch.tanh(actor.trunk(h).chunk(2, -1)[0]))
+    torch.testing.assert_close(action, torch.tanh(actor.gaussian(h)[0]))
     a1, _ = actor(h)
     a2, _ = actor(h)
     assert not torch.equal(a1, a2) and (a1.abs() <= 1).all()
