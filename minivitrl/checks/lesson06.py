@@ -1,0 +1,236 @@
+"""Checks for exercises 06: patchify, random masking, multi-head attention."""
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..augment import center_crop
+from ..vit import attention, patchify
+from ._data import vit_outputs, walker_stacks
+from ._harness import chi2_as_z, check, compare, compare_grads, generator, gradients, shape_of
+
+
+@check("patchify")
+def check_patchify(chk) -> None:
+    """fn(images, patch) -> (B, N, patch*patch*C): the non-overlapping patch x patch windows of
+    each image, numbered row-major over the grid, each flattened in (row, column, channel)
+    order, channel fastest (MAE's order), dtype kept.
+
+    Compared with `vit.patchify` on real walker-walk stacks: 84x84 crops cut into the paper's
+    12x12 patches (uint8 and float), 100x100 newest frames into 10x10, a non-square window."""
+    crops = center_crop(walker_stacks(), 84)
+    for case, images, p in (
+            ("8 real walker-walk stacks, 84x84 uint8 crops, patch 12 (the paper's 49 tokens)", crops[:8], 12),
+            ("the same crops as floats in [0, 1] (the encoder's input), patch 12", crops[:8].float() / 255, 12),
+            ("the newest frames of 4 stacks (3 channels, 100x100), patch 10", walker_stacks()[:4, -3:], 10),
+            ("a non-square 84x48 window of 4 stacks (7 x 4 = 28 patches), patch 12", crops[:4, :, :, 18:66], 12)):
+        want = patchify(images, p)
+        ran, got = chk.call(case, images.clone(), p)
+        if not ran:
+            continue
+        b, c, h, w = images.shape
+        x = images.reshape(b, c, h // p, p, w // p, p)  # (B, C, grid row, row, grid column, column)
+        variants = {
+            "channel-first order inside a patch (channel, row, column); the library's is (row, column, "
+            "channel), channel fastest": x.permute(0, 2, 4, 1, 3, 5).reshape(want.shape),
+            "the column before the row inside a patch; the order is (row, column, channel)":
+                x.permute(0, 2, 4, 5, 3, 1).reshape(want.shape),
+            "patches numbered column-major; patch k sits at grid row k // (W / patch), column k % (W / patch)":
+                x.permute(0, 4, 2, 3, 5, 1).reshape(want.shape),
+            "a plain reshape of the image, which does not cut it into square windows: split H and W into "
+            "(grid, patch) axes and permute": images.reshape(want.shape),
+            "the transpose (B, patch*patch*C, N): the tokens go on dim 1": want.transpose(1, 2)}
+        if compare(chk, case, "the patches", got, want, variants, atol=1e-6, rtol=0, dtype_matters=True):
+            chk.ok()
+
+
+def _mask_problem(b, n, ratio, got) -> str:
+    """'' when `got` is a valid MAE mask of its kind, else what is wrong (count, contract)."""
+    keep = int(n * (1 - ratio) + 1e-9)
+    m = n - keep
+    if not (isinstance(got, tuple) and len(got) == 3 and all(isinstance(t, torch.Tensor) for t in got)):
+        return f"expected three tensors (ids_keep, mask, ids_restore), got {type(got).__name__}"
+    ids_keep, mask, ids_restore = got
+    if mask.shape != (b, n) or mask.dtype != torch.bool:
+        return f"mask should be a ({b}, {n}) bool tensor (True = masked), got {shape_of(mask)} {mask.dtype}"
+    counts = mask.sum(1)
+    if (counts != m).any():
+        hint = ""
+        if counts.min() != counts.max():
+            hint = ("; the count varies across samples, as with a coin flip per token: sort noise and keep "
+                    "the first int(N * (1 - ratio)) tokens of each permutation")
+        elif int(counts[0]) == keep and keep != m:
+            hint = "; the mask is inverted: True means masked"
+        elif int(counts[0]) in (round(ratio * n), int(ratio * n), n - round(n * (1 - ratio))):
+            hint = (f"; count the kept tokens as MAE does, num_keep = int({n} * (1 - {ratio})) = {keep}, and "
+                    f"mask the rest")
+        return (f"every sample should have exactly {n} - int({n} * (1 - {ratio})) = {m} masked tokens, got "
+                f"{int(counts.min())}..{int(counts.max())}{hint}")
+    if ids_keep.shape != (b, keep) or ids_restore.shape != (b, n):
+        return (f"ids_keep should be ({b}, {keep}) and ids_restore ({b}, {n}), got {shape_of(ids_keep)} and "
+                f"{shape_of(ids_restore)}")
+    if ids_keep.dtype != torch.long or ids_restore.dtype != torch.long:
+        return (f"ids_keep and ids_restore index tokens with torch.gather, which takes int64 (torch.long); "
+                f"got {ids_keep.dtype} and {ids_restore.dtype}")
+    tokens = torch.arange(n).expand(b, n)
+    if ids_keep.min() < 0 or ids_keep.max() >= n or ids_restore.min() < 0 or ids_restore.max() >= n:
+        return f"ids_keep and ids_restore should hold token indices 0..{n - 1}"
+    visible = tokens.gather(1, ids_keep)
+    if mask.gather(1, visible).any() or (visible.sort(1).values.diff(dim=1) == 0).any():
+        return f"ids_keep should list each sample's {keep} visible (unmasked) tokens, each once"
+    restored = torch.cat([visible, torch.full((b, m), -1)], 1).gather(1, ids_restore)
+    if not torch.equal(restored, torch.where(mask, -1, tokens)):
+        hint = ("; it looks like the shuffle itself: ids_restore is its argsort, the inverse permutation"
+                if torch.equal(ids_restore[:, :keep], ids_keep) else "")
+        return (f"gathering [visible tokens in ids_keep's order, then {m} mask tokens] with ids_restore should put "
+                f"every visible token back at its own index and a mask token at each masked one{hint}")
+    return ""
+
+
+@check("random masking")
+def check_random_masking(chk) -> None:
+    """fn(batch_size, num_tokens, ratio) -> (ids_keep, mask, ids_restore): per sample an
+    independent, uniformly random set of exactly N_keep = int(N * (1 - ratio)) visible tokens
+    (MAE's count), drawn from torch's generator; ids_keep (B, N_keep) the visible tokens, mask
+    (B, N) bool (True = masked), ids_restore (B, N) the permutation that puts [visible, masked]
+    back in place. No Python loop.
+
+    Checked as MAE uses it (gathering the visible tokens with ids_keep, un-shuffling with
+    ids_restore), for several sizes and ratios; 4096 masks must hide every position equally
+    often (a chi-square test) and differ from sample to sample; torch.manual_seed must make
+    it reproducible."""
+    chk.no_loops("mask the whole batch at once (argsort of a (batch_size, num_tokens) noise "
+                 "tensor), no per-sample loop")
+    for b, n, ratio in ((256, 49, 0.75), (256, 49, 0.4), (64, 49, 0.5), (64, 49, 0.6), (64, 49, 0.0),
+                        (128, 16, 0.9), (1, 49, 0.75), (4096, 49, 0.75), (4096, 49, 0.4)):
+        case = f"batch_size={b}, num_tokens={n}, ratio={ratio}"
+        ran, got = chk.call(case, b, n, ratio)
+        if not ran:
+            continue
+        if problem := _mask_problem(b, n, ratio, got):
+            chk.fail(case, problem)
+            continue
+        mask = got[1]
+        m = int(mask[0].sum())
+        distinct = len(set(map(tuple, mask.tolist())))
+        if math.comb(n, m) > 100 * b and distinct < 0.9 * b:
+            chk.fail(case, f"only {distinct} distinct mask(s) among {b} samples"
+                     + (": the same mask in every sample" if distinct == 1 else "")
+                     + "; draw noise of shape (batch_size, num_tokens), one independent row per sample")
+            continue
+        if b >= 4096 and 0 < m < n:
+            freq, p = mask.sum(0).double(), m / n
+            # Each sample masks exactly m of the n positions, so with uniform masks
+            # sum_k (freq_k - b p)^2 / (b p (1 - p)) is n / (n - 1) times a chi-square(n - 1).
+            z = chi2_as_z(((freq - b * p) ** 2).sum().item() / (b * p * (1 - p)) * (n - 1) / n, n - 1)
+            if z > 5:
+                k = int((freq - b * m / n).abs().argmax())
+                chk.fail(case, f"position {k} is masked in {freq[k] / b:.1%} of the samples, {m / n:.1%} expected "
+                         f"for every position (chi-square z = {z:.0f}): each sample's masked set must be "
+                         f"uniformly random (argsort of uniform noise, without ties)")
+                continue
+        chk.ok()
+    case = "three calls of (32, 49, 0.75): after torch.manual_seed(0), again after torch.manual_seed(0), after torch.manual_seed(1)"
+    masks = []
+    for seed in (0, 0, 1):
+        torch.manual_seed(seed)  # inside the check's own RNG state: the learner's is restored after
+        ran, got = chk.call(case, 32, 49, 0.75)
+        if not (ran and isinstance(got, tuple) and len(got) == 3 and isinstance(got[1], torch.Tensor)):
+            break
+        masks.append(got[1])
+    if len(masks) == 3:
+        if not torch.equal(masks[0], masks[1]):
+            chk.fail(case, "the same seed gave different masks: draw the noise with torch.rand (torch's "
+                     "generator), so that torch.manual_seed makes the masks reproducible")
+        elif torch.equal(masks[0], masks[2]):
+            chk.fail(case, "different seeds gave the same masks: the mask must be random")
+        else:
+            chk.ok()
+
+
+def _heads(qkv, heads, layout="3hd"):
+    b, n, d3 = qkv.shape
+    d = d3 // 3
+    if layout == "3hd":
+        q, k, v = qkv.reshape(b, n, 3, heads, d // heads).permute(2, 0, 3, 1, 4)
+    elif layout == "h3d":
+        q, k, v = qkv.reshape(b, n, heads, 3, d // heads).permute(3, 0, 2, 1, 4)
+    else:  # "3dh": head index fastest inside each of q, k, v
+        q, k, v = qkv.reshape(b, n, 3, d // heads, heads).permute(2, 0, 4, 1, 3)
+    return q, k, v
+
+
+def _attend(q, k, v, scale, dim=-1):
+    return torch.softmax(q @ k.transpose(-2, -1) * scale, dim=dim) @ v
+
+
+def _attention_variants(qkv, heads) -> dict:
+    b, n, d3 = qkv.shape
+    d = d3 // 3
+    dh = d // heads
+    q, k, v = _heads(qkv, heads)
+
+    def merge(x):
+        return x.transpose(1, 2).reshape(b, n, d)
+    s = dh ** -0.5
+    one_q, one_k, one_v = qkv.chunk(3, dim=-1)
+    return {
+        "no 1 / sqrt(d_head) scaling of the scores": merge(_attend(q, k, v, 1.0)),
+        "the scores scaled by 1 / sqrt(D), the full width: scale by 1 / sqrt(d_head), d_head = D / heads":
+            merge(_attend(q, k, v, d ** -0.5)),
+        "the scores scaled by 1 / d_head: scale by 1 / sqrt(d_head)": merge(_attend(q, k, v, 1 / dh)),
+        "a softmax over the queries (dim -2): each query's weights over the keys sum to 1 (dim -1)":
+            merge(_attend(q, k, v, s, dim=-2)),
+        "no softmax: the weights are softmax(q k^T / sqrt(d_head))": merge(q @ k.transpose(-2, -1) * s @ v),
+        "the heads merged by a plain reshape of (B, heads, N, d_head): transpose back to (B, N, heads, "
+        "d_head) first": _attend(q, k, v, s).reshape(b, n, d),
+        "qkv split per head first, (heads, 3, d_head): the layout is [q | k | v], each then cut into heads":
+            merge(_attend(*_heads(qkv, heads, "h3d"), s)),
+        "heads that take every heads-th value of q, k and v: a head is a contiguous slice of d_head values":
+            _attend(*_heads(qkv, heads, "3dh"), s).permute(0, 2, 3, 1).reshape(b, n, d),
+        "q and k swapped (the attention matrix transposed): softmax(q k^T) weighs the keys of each query":
+            merge(_attend(k, q, v, s)),
+        "one head over the full width: cut q, k and v into `heads` slices of D / heads values":
+            _attend(one_q, one_k, one_v, d ** -0.5),
+    }
+
+
+@check("multi-head attention")
+def check_attention(chk) -> None:
+    """fn(qkv, heads) -> (B, N, D): qkv (B, N, 3D) holds [q | k | v] on its last axis; each is
+    cut into `heads` contiguous slices of d_head = D / heads values, each head computes
+    softmax(q k^T / sqrt(d_head)) v over the N tokens, and the heads are concatenated back.
+
+    Compared with `vit.attention` (values and the gradient into qkv) on the qkv of a real
+    ViT's first block for 8 walker-walk crops (8 heads), on random inputs with 3 and 4 heads
+    (the MAE decoder's 64 wide / 4 heads) and with a single head."""
+    g, real = generator(), vit_outputs()["qkv"]
+    for case, qkv, heads in (
+            ("the qkv of a real ViT's first block on 8 walker-walk crops: (8, 49, 384), 8 heads", real, 8),
+            ("random qkv (2, 5, 72) scaled by 2, 3 heads of 8 values", 2 * torch.randn(2, 5, 72, generator=g), 3),
+            ("random qkv (4, 49, 192), 4 heads of 16 (the MAE decoder's width 64)",
+             1.5 * torch.randn(4, 49, 192, generator=g), 4),
+            ("random qkv (3, 7, 48), a single head of 16", 2 * torch.randn(3, 7, 48, generator=g), 1)):
+        want = attention(qkv, heads)
+        leaf, ref = qkv.detach().clone().requires_grad_(True), qkv.detach().clone().requires_grad_(True)
+        ran, got = chk.call(case, leaf, heads)
+        if not ran:
+            continue
+        if not torch.equal(leaf.detach(), qkv):
+            chk.fail(case, "qkv was modified in place")
+            continue
+        scale = want.abs().max().item()
+        if not compare(chk, case, "the output", got, want.detach(), _attention_variants(qkv, heads),
+                       atol=1e-5 * max(1.0, scale), rtol=1e-4):
+            if isinstance(got, torch.Tensor) and got.shape == (qkv.shape[0], heads, qkv.shape[1], want.shape[-1] // heads):
+                chk.failures[-1] += "; merge the heads back to (B, N, D): transpose(1, 2), then reshape"
+            continue
+        if not got.requires_grad:
+            chk.fail(case, "the output is not differentiable in qkv (no .detach(), no numpy): the ViT learns "
+                     "through it")
+            continue
+        w = torch.randn(want.shape, generator=g)
+        if compare_grads(chk, case, gradients(got, {"qkv": leaf}, w), gradients(attention(ref, heads), {"qkv": ref}, w),
+                         atol=1e-4, rtol=1e-3):
+            chk.ok()
