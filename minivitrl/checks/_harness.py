@@ -48,13 +48,16 @@ class Checker:
     def _where(self, exc: BaseException) -> str:
         """' (line n of my_fn)': the learner's last line that ran before the exception."""
         code = getattr(self.fn, "__code__", None)
-        line = None
-        tb = exc.__traceback__
-        while tb is not None:
-            if code is not None and tb.tb_frame.f_code.co_filename == code.co_filename:
+        if code is None:
+            return ""
+        last = max((line for *_, line in code.co_lines() if line is not None), default=code.co_firstlineno)
+        line, tb = None, exc.__traceback__
+        while tb is not None:  # the innermost frame inside the function's own lines
+            f = tb.tb_frame.f_code
+            if f.co_filename == code.co_filename and code.co_firstlineno <= tb.tb_lineno <= last:
                 line = tb.tb_lineno - code.co_firstlineno + 1
             tb = tb.tb_next
-        return f" (line {line} of {self.name})" if line and line > 0 else ""
+        return f" (line {line} of {self.name})" if line else ""
 
     def ok(self) -> None:
         self.passed += 1
@@ -222,15 +225,15 @@ def compare_grads(chk: Checker, case: str, got: dict, want: dict, hints: dict | 
     hints = hints or {}
     for name, w in want.items():
         g = got.get(name)
-        w_zero = w is None or not bool(w.abs().sum() > 0)
         g_zero = g is None or not bool(g.abs().sum() > 0)
-        if w_zero and g_zero:
-            continue
-        if w_zero:
+        if w is None:  # no path from this input to the library's output
+            if g_zero:
+                continue
             chk.fail(case, f"the value is right, but gradient flows into {name}, which must get none"
                      + hints.get((name, "leak"), ""))
             return False
-        if g_zero:
+        g = torch.zeros_like(w) if g is None else g
+        if g_zero and bool(w.abs().sum() > 0):
             chk.fail(case, f"the value is right, but no gradient reaches {name}"
                      + hints.get((name, "none"), ": something on its path is detached or not a torch op"))
             return False

@@ -151,9 +151,18 @@ def _repeat_case(chk, repeat: int, n_steps: int) -> bool:
             chk.fail(case, f"expected a tuple (reward, time_step, frames), got {type(got).__name__}")
             return False
         got_r, got_ts, got_frames = got
+        if isinstance(got_frames, bool) or got_frames != want_frames:
+            hint = ""
+            if want_ts.last() and got_frames == repeat:
+                hint = ("; the episode ended after fewer frames: count the frames actually stepped and "
+                        "stop at time_step.last()")
+            elif got_frames == want_frames + 1:
+                hint = f"; one frame too many: step exactly `repeat` frames, range({repeat})"
+            chk.fail(case, f"expected frames={want_frames}, got {got_frames!r}{hint}")
+            return False
         if not isinstance(got_r, (int, float, np.floating, np.integer)) or not _close_reward(got_r, want_r):
             hint = ""
-            if isinstance(got_r, (int, float, np.floating, np.integer)) and len(rewards) > 1:
+            if isinstance(got_r, (int, float, np.floating, np.integer)):
                 for value, why in ((rewards[-1], "the last frame's reward alone: sum the rewards of all frames"),
                                    (rewards[0], "the first frame's reward alone: sum the rewards of all frames"),
                                    (float(np.mean(rewards)), "the mean: the agent's reward is the sum over the "
@@ -166,13 +175,6 @@ def _repeat_case(chk, repeat: int, n_steps: int) -> bool:
             w, g = fmt_pair(want_r, float(got_r)) if isinstance(got_r, (int, float, np.floating, np.integer)) \
                 else (f"{want_r:.6g}", repr(got_r))
             chk.fail(case, f"per-frame rewards {fmt(rewards, 3)} should sum to {w}, got {g}{hint}")
-            return False
-        if isinstance(got_frames, bool) or got_frames != want_frames:
-            hint = ""
-            if want_ts.last() and got_frames == repeat:
-                hint = ("; the episode ended after fewer frames: count the frames actually stepped and "
-                        "stop at time_step.last()")
-            chk.fail(case, f"expected frames={want_frames}, got {got_frames!r}{hint}")
             return False
         if not hasattr(got_ts, "step_type") or not _same_time_step(got_ts, want_ts):
             which = [i for i, ts in enumerate(per_frame, 1) if hasattr(got_ts, "step_type")
@@ -219,8 +221,8 @@ def check_done_flags(chk) -> None:
                dm_env.truncation(1.0, first.observation)),
               ("a last step with discount 0.5 (StepType.LAST): the task ended but not in a terminal state",
                dm_env.truncation(1.0, first.observation, discount=0.5))]
+    results = []
     for case, ts in cases:
-        want = done_flags(ts)
         ran, got = chk.call(case, ts)
         if not ran:
             continue
@@ -228,12 +230,14 @@ def check_done_flags(chk) -> None:
                 and all(isinstance(v, (bool, np.bool_)) for v in got)):
             chk.fail(case, f"expected a pair of booleans (terminated, truncated), got {got!r}")
             continue
-        got = tuple(bool(v) for v in got)
+        results.append((case, ts, done_flags(ts), tuple(bool(v) for v in got)))
+    swapped = all(got == want[::-1] for *_, want, got in results) and any(got != want for *_, want, got in results)
+    for case, ts, want, got in results:
         if got == want:
             chk.ok()
             continue
         hint = ""
-        if got == want[::-1]:
+        if swapped:
             hint = "; the pair is (terminated, truncated), in that order"
         elif got == (True, True):
             hint = "; a step is terminated or truncated, never both"

@@ -149,7 +149,7 @@ def check_valid_slots(chk) -> None:
         ran, got = chk.call(what, steps.clone(), buf.size, buf.ptr, capacity, k)
         if not ran:
             continue
-        if not isinstance(got, torch.Tensor) or got.dim() != 1 or got.is_floating_point():
+        if not isinstance(got, torch.Tensor) or got.dim() != 1 or got.is_floating_point() or got.dtype == torch.bool:
             hint = ""
             if isinstance(got, torch.Tensor) and got.dtype == torch.bool:
                 hint = ": that is a mask; return the indices of its True entries (torch.nonzero(ok).squeeze(1))"

@@ -243,7 +243,7 @@ def check_actor_loss(chk) -> None:
                 return (log_prob, *agent.critic(states, action))
             m_, s_, rm, rs = _leaf(mu), _leaf(log_std), _leaf(mu), _leaf(log_std)
             args, ref_args = forward(m_, s_), forward(rm, rs)
-            leaves, ref_leaves = {"mu": m_, "log_std": s_}, {"mu": rm, "log_std": rs}
+            leaves, ref_leaves = {"the actor's mean mu": m_, "the actor's log_std": s_}, {"the actor's mean mu": rm, "the actor's log_std": rs}
         else:
             args = tuple(_leaf(x) for x in (lp, q1, q2))
             ref_args = tuple(_leaf(x) for x in (lp, q1, q2))
@@ -270,8 +270,8 @@ def check_actor_loss(chk) -> None:
                 ("log_prob", "none"): ": the entropy term must train the policy (do not detach log_prob)",
                 ("q1", "none"): ": the policy learns by raising Q through the action (do not detach Q)",
                 ("q2", "none"): ": the policy learns by raising Q through the action (do not detach Q)",
-                ("mu", "none"): ": do not detach log_prob or Q: the policy learns through both",
-                ("log_std", "none"): ": do not detach log_prob or Q: the policy learns through both"}):
+                ("the actor's mean mu", "none"): ": do not detach log_prob or Q: the policy learns through both",
+                ("the actor's log_std", "none"): ": do not detach log_prob or Q: the policy learns through both"}):
             chk.ok()
 
 
@@ -312,7 +312,7 @@ def check_alpha_loss(chk) -> None:
             def forward(m, s):
                 return tanh_gaussian(m, s, noise)[1]
             m_, s_, rm, rs = _leaf(mu), _leaf(log_std), _leaf(mu), _leaf(log_std)
-            arg, ref_arg, leaves, ref_leaves = forward(m_, s_), forward(rm, rs), {"mu": m_}, {"mu": rm}
+            arg, ref_arg, leaves, ref_leaves = forward(m_, s_), forward(rm, rs), {"the actor's mean mu": m_}, {"the actor's mean mu": rm}
         else:
             arg, ref_arg = _leaf(lp), _leaf(lp)
             leaves, ref_leaves = {"log_prob": arg}, {"log_prob": ref_arg}
@@ -334,7 +334,7 @@ def check_alpha_loss(chk) -> None:
                 "train the policy")
         if compare_grads(chk, case, got_g, want_g, hints={
                 ("log_alpha", "none"): ": alpha = log_alpha.exp() must carry the gradient (do not detach it)",
-                ("log_prob", "leak"): leak, ("mu", "leak"): leak}):
+                ("log_prob", "leak"): leak, ("the actor's mean mu", "leak"): leak}):
             chk.ok()
 
 
@@ -365,8 +365,8 @@ def check_soft_update(chk) -> None:
     Compared with `utils.soft_update` on a real critic / target critic pair (tau 0.01), a
     real RAD encoder / momentum encoder (tau 0.05), and a small MLP with a LayerNorm at tau
     0.3, 1 and 0. The paper's Eq. (EMA) swaps the two weights (docs/paper-notes.md, NOTES 3)."""
-    g = generator()
-    for case, net, target, tau in _ema_pairs(g):
+    wrong = []  # (case, message, the mistakes it matches): named once all cases have run
+    for case, net, target, tau in _ema_pairs(generator()):
         want = copy.deepcopy(target)
         soft_update(net, want, tau)
         online = [p.detach().clone() for p in net.parameters()]
@@ -392,29 +392,35 @@ def check_soft_update(chk) -> None:
             chk.ok()
             continue
         unchanged = [i for i in bad if torch.equal(now[i], old[i])]
-        hint = ""
-        if len(unchanged) == len(now) and tau > 0:
-            hint = ("; target did not change: update its tensors in place (p_target.lerp_(p, tau), or "
-                    "p_target.copy_(...) under torch.no_grad()); rebinding a loop variable changes nothing")
-            if isinstance(got, nn.Module):
-                hint += ", and returning a new module leaves the agent's target as it was"
+        matches = {name for name, value in (
+            ("swapped", lambda o, t: (1 - tau) * o + tau * t), ("both", lambda o, t: tau * (o + t)),
+            ("copy", lambda o, t: o), ("no rest", lambda o, t: tau * o))
+            if all(same(now[i], value(online[i], old[i]), 1e-6, 1e-5) for i in range(len(now)))}
+        if len(unchanged) == len(now):
+            matches.add("unchanged")
         elif unchanged:
-            hint = (f"; {len(unchanged)} of {len(now)} parameters were not updated, e.g. {names[unchanged[0]]}: "
-                    f"update every tensor of target.parameters()")
-        else:
-            i = bad[0]
-            o, t = online[i], old[i]
-            hint = looks_like(now[i], {
-                "(1 - tau) * net + tau * target: the paper's Eq. (EMA) as printed, with the weights swapped "
-                "(NOTES 3); the target keeps 1 - tau of itself": (1 - tau) * o + tau * t,
-                "tau * (net + target): the target keeps (1 - tau) of itself": tau * (o + t),
-                "a copy of net: tau is the fraction of net, the rest stays target": o,
-                "tau * net alone: add (1 - tau) * target": tau * o}, 1e-6, 1e-5)
+            matches.add(f"partly: {len(unchanged)} of {len(now)} parameters were not updated, e.g. "
+                        f"{names[unchanged[0]]}: update every tensor of target.parameters()")
         i = bad[0]
         w, got_v = wants[i].detach().flatten(), now[i].detach().flatten()
         j = int((~close(got_v, w, 1e-6, 1e-5)).nonzero()[0])
-        chk.fail(case, f"{names[i]} of target: expected {w[j].item():.6g} = {tau} * {online[i].flatten()[j].item():.6g}"
-                 f" + {1 - tau:g} * {old[i].flatten()[j].item():.6g}, got {got_v[j].item():.6g}; "
-                 f"{len(bad)} of {len(now)} tensors differ{hint}")
-
-
+        wrong.append((case, f"{names[i]} of target: expected {w[j].item():.6g} = {tau} * "
+                            f"{online[i].flatten()[j].item():.6g} + {1 - tau:g} * {old[i].flatten()[j].item():.6g}, "
+                            f"got {got_v[j].item():.6g}; {len(bad)} of {len(now)} tensors differ", matches,
+                      isinstance(got, nn.Module)))
+    # One mistake explains every failing case (at tau = 1 the swapped form leaves target as it was).
+    common = set.intersection(*(m for _, _, m, _ in wrong)) if wrong else set()
+    why = {
+        "swapped": "(1 - tau) * net + tau * target: the paper's Eq. (EMA) as printed, with the weights swapped "
+                   "(NOTES 3); the target keeps 1 - tau of itself",
+        "both": "tau * (net + target): the target keeps (1 - tau) of itself",
+        "copy": "a copy of net: tau is the fraction of net, the rest stays target",
+        "no rest": "tau * net alone: add (1 - tau) * target",
+        "unchanged": "target did not change: update its tensors in place (p_target.lerp_(p, tau), or "
+                     "p_target.copy_(...) under torch.no_grad()); rebinding a loop variable changes nothing"}
+    for case, message, matches, returned_module in wrong:
+        name = next((n for n in why if n in common), None) or next((n for n in why if n in matches), None)
+        hint = f"; it looks like {why[name]}" if name else next((f"; {m[8:]}" for m in matches if m.startswith("partly")), "")
+        if name == "unchanged" and returned_module:
+            hint += ", and returning a new module leaves the agent's target as it was"
+        chk.fail(case, message + hint)

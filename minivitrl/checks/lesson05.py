@@ -10,9 +10,10 @@ from .lesson03 import crop_offsets, offsets_problem
 
 
 def _module_of(name: str) -> str:
-    """'encoder.convs.0.weight' -> 'encoder.convs'; 'critic.q1.2.bias' -> 'critic'."""
+    """'encoder.convs.0.weight' -> 'encoder.convs', 'encoder.pos_embed' -> itself,
+    'critic.q1.2.bias' -> 'critic'."""
     parts = name.split(".")
-    return ".".join(parts[:2]) if parts[0] == "encoder" and len(parts) > 2 else parts[0]
+    return ".".join(parts[:2]) if parts[0] == "encoder" else parts[0]
 
 
 _WHY = {  # (group, module, 'missing' | 'extra') -> what it means
@@ -66,6 +67,7 @@ def _groups_problem(agent, got) -> str:
             whole = bool(encoder) and encoder <= diff  # the whole encoder, named once
             modules = sorted({_module_of(name_of[i]) for i in diff - (encoder if whole else set())}
                              | ({"encoder"} if whole else set()))
+            by_why = {}
             for m in modules:
                 key = m
                 if m.startswith("encoder.") and m.split(".")[1] in ("fc", "ln") and group == "actor":
@@ -77,8 +79,12 @@ def _groups_problem(agent, got) -> str:
                     why = "the EMA targets are in no optimiser: they only follow by soft_update"
                 elif m == "log_alpha" and kind == "extra":
                     why = "log_alpha has its own optimiser, with its own learning rate"
-                what = "is missing" if kind == "missing" else "should not be there"
-                problems.append(f"{group}: agent.{m} {what}" + (f" ({why})" if why else ""))
+                if kind == "missing" and key == "encoder" and not whole:
+                    why = "all of agent.encoder.parameters(), whatever the encoder's layers: " + why
+                by_why.setdefault(why, []).append(f"agent.{m}")
+            for why, names in by_why.items():
+                problems.append(f"the {group} optimiser {'lacks' if kind == 'missing' else 'holds'} "
+                                f"{', '.join(names)}" + (f" ({why})" if why else ""))
     return "; ".join(problems[:4])
 
 

@@ -60,7 +60,8 @@ def _mask_problem(b, n, ratio, got) -> str:
         if counts.min() != counts.max():
             hint = ("; the count varies across samples, as with a coin flip per token: sort noise and keep "
                     "the first int(N * (1 - ratio)) tokens of each permutation")
-        elif int(counts[0]) == keep and keep != m:
+        elif (ids_keep.dim() == 2 and len(ids_keep) == b and ids_keep.dtype == torch.long and 0 < ids_keep.shape[1]
+              and bool(mask.gather(1, ids_keep.clamp(0, n - 1)).all())):
             hint = "; the mask is inverted: True means masked"
         elif int(counts[0]) in (round(ratio * n), int(ratio * n), n - round(n * (1 - ratio))):
             hint = (f"; count the kept tokens as MAE does, num_keep = int({n} * (1 - {ratio})) = {keep}, and "

@@ -56,8 +56,10 @@ def check_mae_loss(chk) -> None:
             ("the same crops, predictions equal to the target on the masked patches and noise on the visible "
              "ones: the loss is 0", crops, torch.where(mask75[..., None], target, torch.randn(target.shape, generator=g)),
              mask75, 12),
-            ("the same crops, random predictions, a mask hiding 20 % of sample 0's patches up to 90 % of sample 7's",
-             crops, torch.randn(8, 49, 1296, generator=g), uneven, 12),
+            ("the same crops, a mask hiding 20 % of sample 0's patches up to 90 % of sample 7's, predictions "
+             "exact on the visible patches and off by noise growing from sample 0 to 7 on the masked ones", crops,
+             target + uneven[..., None] * torch.randn(target.shape, generator=g) * torch.linspace(0.5, 4, 8)[:, None, None],
+             uneven, 12),
             ("the newest frames of 4 stacks (3 channels, 100x100), patch 10, random predictions, 75 % masked",
              frames, torch.randn(4, 100, 300, generator=g), random_masking(4, 100, 0.75)[1], 10)):
         want = mae_loss(obs, pred, mask, p)

@@ -1,0 +1,211 @@
+"""Lesson 03's checks, both ways: the random crop and the CNN's output sizes."""
+import math
+
+import torch
+
+from _checks import both_directions
+from minivitrl import random_crop
+from minivitrl.encoders import conv_sides
+
+
+def _gather(obs, dy, dx, size):
+    return obs.unfold(2, size, 1).unfold(3, size, 1)[torch.arange(obs.shape[0]), :, dy, dx]
+
+
+# ---------------------------------------------------------------- random crop
+
+def rc_advanced_indexing(obs, size=84, generator=None):
+    b, _, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (b,), generator=generator)
+    dx = torch.randint(0, w - size + 1, (b,), generator=generator)
+    rows = (dy[:, None] + torch.arange(size))[:, :, None]
+    cols = (dx[:, None] + torch.arange(size))[:, None, :]
+    return obs.permute(0, 2, 3, 1)[torch.arange(b)[:, None, None], rows, cols].permute(0, 3, 1, 2)
+
+
+def rc_floor_of_uniform(obs, size=84, generator=None):
+    """Offsets from floor(U * n): uniform too, drawn in another order."""
+    b, _, h, w = obs.shape
+    u = torch.rand(2, b, generator=generator)
+    return _gather(obs, (u[0] * (h - size + 1)).long(), (u[1] * (w - size + 1)).long(), size)
+
+
+def rc_gather(obs, size=84, generator=None):
+    b, c, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (b,), generator=generator)
+    dx = torch.randint(0, w - size + 1, (b,), generator=generator)
+    rows = (dy[:, None] + torch.arange(size)).view(b, 1, size, 1).expand(b, c, size, w)
+    x = obs.gather(2, rows)
+    cols = (dx[:, None] + torch.arange(size)).view(b, 1, 1, size).expand(b, c, size, size)
+    return x.gather(3, cols)
+
+
+def rc_same_offset_for_all(obs, size=84, generator=None):
+    b, _, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (1,), generator=generator).expand(b)
+    dx = torch.randint(0, w - size + 1, (1,), generator=generator).expand(b)
+    return _gather(obs, dy, dx, size)
+
+
+def rc_high_end_excluded(obs, size=84, generator=None):
+    b, _, h, w = obs.shape
+    return _gather(obs, torch.randint(0, h - size, (b,), generator=generator),
+                   torch.randint(0, w - size, (b,), generator=generator), size)
+
+
+def rc_rounded_uniform(obs, size=84, generator=None):
+    """round(U * (H - size)): every offset reachable, the two ends half as often."""
+    b, _, h, w = obs.shape
+    u = torch.rand(2, b, generator=generator)
+    return _gather(obs, (u[0] * (h - size)).round().long(), (u[1] * (w - size)).round().long(), size)
+
+
+def rc_one_offset_both_axes(obs, size=84, generator=None):
+    d = torch.randint(0, obs.shape[2] - size + 1, (obs.shape[0],), generator=generator)
+    return _gather(obs, d, d.clamp(max=obs.shape[3] - size), size)
+
+
+def rc_shifted_column(obs, size=84, generator=None):
+    """dx follows dy: each uniform, not independent."""
+    b, _, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (b,), generator=generator)
+    return _gather(obs, dy, (dy + 3) % (w - size + 1), size)
+
+
+def rc_height_for_both(obs, size=84, generator=None):
+    """The column offset drawn on 0..H-size: wrong for a non-square batch."""
+    b, _, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (b,), generator=generator)
+    dx = torch.randint(0, h - size + 1, (b,), generator=generator)
+    return _gather(obs, dy, dx, size)
+
+
+def rc_python_loop(obs, size=84, generator=None):
+    b, _, h, w = obs.shape
+    dy = torch.randint(0, h - size + 1, (b,), generator=generator).tolist()
+    dx = torch.randint(0, w - size + 1, (b,), generator=generator).tolist()
+    return torch.stack([obs[i, :, dy[i]:dy[i] + size, dx[i]:dx[i] + size] for i in range(b)])
+
+
+def rc_ignores_generator(obs, size=84, generator=None):
+    b, _, h, w = obs.shape
+    return _gather(obs, torch.randint(0, h - size + 1, (b,)), torch.randint(0, w - size + 1, (b,)), size)
+
+
+def rc_float_output(obs, size=84, generator=None):
+    return random_crop(obs, size, generator).float() / 255
+
+
+def rc_wrong_samples(obs, size=84, generator=None):
+    return random_crop(obs, size, generator).roll(1, 0)
+
+
+def rc_in_place(obs, size=84, generator=None):
+    out = random_crop(obs, size, generator)
+    obs.zero_()
+    return out
+
+
+# ---------------------------------------------------------------- conv sides
+
+def cs_floor(image_size, layers=4):
+    sides, n = [], image_size
+    for i in range(layers):
+        n = math.floor((n - 3) / (2 if i == 0 else 1)) + 1
+        sides.append(n)
+    return sides
+
+
+def cs_closed_form(image_size, layers=4):
+    first = (image_size - 1) // 2
+    return [first - 2 * i for i in range(layers)]
+
+
+def cs_halving(image_size, layers=4):
+    sides = [image_size // 2 - 1]
+    for _ in range(layers - 1):
+        sides.append(sides[-1] - 2)
+    return sides
+
+
+def cs_true_division(image_size, layers=4):
+    sides, n = [], image_size
+    for i in range(layers):
+        n = (n - 3) / (2 if i == 0 else 1) + 1
+        sides.append(n)
+    return sides
+
+
+def cs_ceil(image_size, layers=4):
+    sides, n = [], image_size
+    for i in range(layers):
+        n = math.ceil((n - 3) / (2 if i == 0 else 1)) + 1
+        sides.append(n)
+    return sides
+
+
+def cs_no_plus_one(image_size, layers=4):
+    sides, n = [], image_size
+    for i in range(layers):
+        n = (n - 3) // (2 if i == 0 else 1)
+        sides.append(n)
+    return sides
+
+
+def cs_padding(image_size, layers=4):
+    sides, n = [], image_size
+    for i in range(layers):
+        n = (n + 2 - 3) // (2 if i == 0 else 1) + 1
+        sides.append(n)
+    return sides
+
+
+def cs_all_stride_two(image_size, layers=4):
+    sides, n = [], image_size
+    for _ in range(layers):
+        n = (n - 3) // 2 + 1
+        sides.append(n)
+    return sides
+
+
+def cs_with_input(image_size, layers=4):
+    return [image_size] + conv_sides(image_size, layers)
+
+
+def cs_last_only(image_size, layers=4):
+    return [conv_sides(image_size, layers)[-1]]
+
+
+def cs_float_ints(image_size, layers=4):
+    return [float(v) for v in conv_sides(image_size, layers)]
+
+
+CORRECT = {
+    "check_random_crop": [random_crop, rc_advanced_indexing, rc_floor_of_uniform, rc_gather],
+    "check_conv_sizes": [conv_sides, cs_floor, cs_closed_form],
+}
+
+WRONG = [
+    ("check_random_crop", rc_same_offset_for_all, "every sample got the same offset"),
+    ("check_random_crop", rc_high_end_excluded, "randint's high end is exclusive"),
+    ("check_random_crop", rc_rounded_uniform, "the two end offsets come up half as often"),
+    ("check_random_crop", rc_one_offset_both_axes, "draw the row and column offsets separately"),
+    ("check_random_crop", rc_shifted_column, "not independent of each other"),
+    ("check_random_crop", rc_height_for_both, "raised IndexError: index 15 is out of bounds for dimension 2 with size 7 (line 6 of rc_height_for_both)"),
+    ("check_random_crop", rc_python_loop, "a list comprehension"),
+    ("check_random_crop", rc_ignores_generator, "torch.randint(..., generator=generator)"),
+    ("check_random_crop", rc_float_output, "expected dtype torch.uint8"),
+    ("check_random_crop", rc_wrong_samples, "it holds pixels of sample"),
+    ("check_random_crop", rc_in_place, "modified in place"),
+    ("check_conv_sizes", cs_halving, "n // 2 - 1"),
+    ("check_conv_sizes", cs_true_division, "true division"),
+    ("check_conv_sizes", cs_ceil, "rounded up"),
+    ("check_conv_sizes", cs_no_plus_one, "without the + 1"),
+    ("check_conv_sizes", cs_padding, "padding 1 assumed"),
+    ("check_conv_sizes", cs_all_stride_two, "stride 2 in every layer"),
+    ("check_conv_sizes", cs_with_input, "the sides of the input as well"),
+    ("check_conv_sizes", cs_last_only, "not only the last"),
+    ("check_conv_sizes", cs_float_ints, "not ints"),
+]
+
+test_accepts, test_rejects = both_directions(CORRECT, WRONG)
