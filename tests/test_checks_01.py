@@ -50,6 +50,10 @@ def fs_new_axis(frames, k):
     return [np.stack([frames[max(i, 0)] for i in range(t - k + 1, t + 1)]) for t in range(len(frames))]
 
 
+def fs_one_frame_too_many(frames, k):
+    return [np.concatenate([frames[max(i, 0)] for i in range(t - k, t + 1)]) for t in range(len(frames))]
+
+
 def fs_float(frames, k):
     return [o.astype(np.float32) for o in fs_clamped_indices(frames, k)]
 
@@ -149,6 +153,11 @@ def rs_one_frame_too_many(env, action, repeat):
     return reward, ts, frames
 
 
+def rs_order(env, action, repeat):
+    reward, ts, frames = repeat_step(env, action, repeat)
+    return reward, frames, ts
+
+
 # ---------------------------------------------------------------- terminated / truncated
 
 def df_step_type(ts):
@@ -200,6 +209,7 @@ WRONG = [
     ("check_frame_stack", fs_window_one_early, "one frame too early"),
     ("check_frame_stack", fs_new_axis, "np.stack adds an axis"),
     ("check_frame_stack", fs_float, "should stay uint8"),
+    ("check_frame_stack", fs_one_frame_too_many, "the stack holds k ="),
     ("check_repeat_step", rs_last_frame_reward, "the last frame's reward alone"),
     ("check_repeat_step", rs_mean_reward, "that is the mean"),
     ("check_repeat_step", rs_no_early_stop, "count the frames actually stepped and stop at time_step.last()"),
@@ -208,6 +218,7 @@ WRONG = [
     ("check_repeat_step", rs_returns_first_time_step, "it is the time step of frame 1 of 8: return the last one"),
     ("check_repeat_step", rs_counts_repeat, "count the frames actually stepped"),
     ("check_repeat_step", rs_one_frame_too_many, "one frame too many"),
+    ("check_repeat_step", rs_order, "(reward, time_step, frames), in that order"),
     ("check_done_flags", df_time_limit_terminates, "a time limit (or any last step with discount > 0) is not"),
     ("check_done_flags", df_truncated_any_last, "never both"),
     ("check_done_flags", df_swapped, "(terminated, truncated), in that order"),

@@ -64,6 +64,10 @@ def si_clamp_one_short(slots, step_in_episode, k, capacity):
     return (slots[:, None] - back) % capacity
 
 
+def si_transposed(slots, step_in_episode, k, capacity):
+    return stack_indices(slots, step_in_episode, k, capacity).T
+
+
 def si_float(slots, step_in_episode, k, capacity):
     return stack_indices(slots, step_in_episode, k, capacity).float()
 
@@ -132,6 +136,10 @@ def vs_mask(step_in_episode, size, ptr, capacity, k):
     return ok
 
 
+def vs_nonzero_2d(step_in_episode, size, ptr, capacity, k):
+    return torch.nonzero(vs_mask(step_in_episode, size, ptr, capacity, k))
+
+
 CORRECT = {
     "check_stack_indices": [stack_indices, si_walk_back, si_max_of_episode_start, si_per_slot_loop],
     "check_valid_slots": [valid_slots, vs_mask_then_drop, vs_sets],
@@ -146,6 +154,7 @@ WRONG = [
     ("check_stack_indices", si_shifted_back, "the last column is the slot itself"),
     ("check_stack_indices", si_clamp_one_short, "clamped one frame short"),
     ("check_stack_indices", si_float, "should be integers"),
+    ("check_stack_indices", si_transposed, "transposed; one row per sampled slot"),
     ("check_valid_slots", vs_keeps_oldest, "the oldest slots are kept"),
     ("check_valid_slots", vs_keeps_reset_frames, "reset frames are kept"),
     ("check_valid_slots", vs_slice_without_wrap, "stops at the end of the ring"),
@@ -153,6 +162,7 @@ WRONG = [
     ("check_valid_slots", vs_one_too_few, "frame_stack - 1 oldest slots dropped"),
     ("check_valid_slots", vs_newest_dropped, "the newest slots dropped"),
     ("check_valid_slots", vs_mask, "that is a mask"),
+    ("check_valid_slots", vs_nonzero_2d, "squeeze(1) it"),
 ]
 
 test_accepts, test_rejects = both_directions(CORRECT, WRONG)

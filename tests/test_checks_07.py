@@ -65,6 +65,22 @@ def ml_absolute_error(obs, pred, mask, patch_size):
     return (pred - _target(obs, patch_size)).abs().mean(-1)[mask].mean()
 
 
+def ml_masked_product_mean(obs, pred, mask, patch_size):
+    return ((pred - _target(obs, patch_size)).pow(2).mean(-1) * mask).mean()
+
+
+def ml_eps_after_sqrt(obs, pred, mask, patch_size):
+    x = patchify(obs.float() / 255, patch_size)
+    t = (x - x.mean(-1, keepdim=True)) / (x.var(-1, keepdim=True, correction=0).sqrt() + 1e-6)
+    return (pred - t).pow(2).mean(-1)[mask].mean()
+
+
+def ml_std_without_eps(obs, pred, mask, patch_size):
+    x = patchify(obs.float() / 255, patch_size)
+    t = (x - x.mean(-1, keepdim=True)) / x.std(-1, keepdim=True)
+    return (pred - t).pow(2).mean(-1)[mask].mean()
+
+
 def ml_detached(obs, pred, mask, patch_size):
     return mae_loss(obs, pred.detach(), mask, patch_size)
 
@@ -258,6 +274,9 @@ WRONG = [
     ("check_mae_loss", ml_per_sample_mean, "each sample's mean over its masked patches"),
     ("check_mae_loss", ml_absolute_error, "the absolute error"),
     ("check_mae_loss", ml_detached, "not differentiable"),
+    ("check_mae_loss", ml_masked_product_mean, "divides by every patch"),
+    ("check_mae_loss", ml_eps_after_sqrt, "1e-6 added after the square root"),
+    ("check_mae_loss", ml_std_without_eps, "a patch of one colour has variance 0"),
     ("check_mae_loss", ml_gradient_to_visible, "only the masked patches' predictions may receive gradient"),
     ("check_data2vec_target", dv_bottom_layers, "the bottom blocks"),
     ("check_data2vec_target", dv_no_layer_norm, "no LayerNorm"),

@@ -80,6 +80,8 @@ def check_frame_stack(chk) -> None:
                 extra = ""
                 if g.shape == (k, *frames[0].shape):
                     extra = " (np.stack adds an axis: concatenate the frames on the channel axis)"
+                elif g.shape[1:] == w.shape[1:] and g.shape[0] % 3 == 0:
+                    extra = f" ({g.shape[0] // 3} frames: the stack holds k = {k})"
                 chk.fail(case, f"observation {t} should have shape {w.shape} (k frames of 3 channels on "
                          f"the channel axis), got {g.shape}{extra}")
                 break
@@ -151,6 +153,9 @@ def _repeat_case(chk, repeat: int, n_steps: int) -> bool:
             chk.fail(case, f"expected a tuple (reward, time_step, frames), got {type(got).__name__}")
             return False
         got_r, got_ts, got_frames = got
+        if hasattr(got_frames, "step_type") or hasattr(got_r, "step_type"):
+            chk.fail(case, "the tuple is (reward, time_step, frames), in that order")
+            return False
         if isinstance(got_frames, bool) or got_frames != want_frames:
             hint = ""
             if want_ts.last() and got_frames == repeat:
@@ -158,7 +163,7 @@ def _repeat_case(chk, repeat: int, n_steps: int) -> bool:
                         "stop at time_step.last()")
             elif got_frames == want_frames + 1:
                 hint = f"; one frame too many: step exactly `repeat` frames, range({repeat})"
-            chk.fail(case, f"expected frames={want_frames}, got {got_frames!r}{hint}")
+            chk.fail(case, f"expected frames={want_frames}, got {got_frames!r:.40}{hint}")
             return False
         if not isinstance(got_r, (int, float, np.floating, np.integer)) or not _close_reward(got_r, want_r):
             hint = ""

@@ -88,7 +88,9 @@ def check_stack_indices(chk) -> None:
             continue
         if not isinstance(got, torch.Tensor) or got.shape != want.shape:
             hint = ""
-            if isinstance(got, torch.Tensor) and got.dim() == 2 and got.shape[1] == k:
+            if isinstance(got, torch.Tensor) and got.shape == want.shape[::-1]:
+                hint = ": transposed; one row per sampled slot, its frame_stack + 1 slots oldest first"
+            elif isinstance(got, torch.Tensor) and got.dim() == 2 and got.shape[1] == k:
                 hint = (f": {k} columns, one short: a transition needs frame_stack + 1 = {k + 1} frames "
                         f"(obs is the first {k}, next_obs the last {k})")
             chk.fail(what, f"expected a tensor of shape {tuple(want.shape)} (one row of frame_stack + 1 = "
@@ -153,6 +155,8 @@ def check_valid_slots(chk) -> None:
             hint = ""
             if isinstance(got, torch.Tensor) and got.dtype == torch.bool:
                 hint = ": that is a mask; return the indices of its True entries (torch.nonzero(ok).squeeze(1))"
+            elif isinstance(got, torch.Tensor) and got.dim() == 2 and got.shape[1] == 1:
+                hint = ": torch.nonzero returns (N, 1); squeeze(1) it"
             chk.fail(what, f"expected a 1-D LongTensor of slot indices, got {shape_of(got)}"
                      + (f" of {got.dtype}" if isinstance(got, torch.Tensor) else "") + hint)
             continue

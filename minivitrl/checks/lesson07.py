@@ -30,6 +30,11 @@ def _mae_variants(obs, pred, mask, p) -> dict:
         "each sample's mean over its masked patches, then the mean over samples: with unequal counts that "
         "weighs samples differently; take the mean over all masked patches of the batch": per_sample.mean(),
         "the absolute error: MAE's loss is the squared error": (e - _norm_last(x)).abs().mean(-1)[mask].mean(),
+        "(error * mask).mean(), which divides by every patch: divide by the number of masked patches":
+            (err.mean(-1) * mask).mean(),
+        "1e-6 added after the square root: MAE adds it to the variance, sqrt(var + 1e-6)":
+            (e - (x - x.mean(-1, keepdim=True)) / (x.var(-1, keepdim=True, correction=0).sqrt() + 1e-6)
+             ).pow(2).mean(-1)[mask].mean(),
     }
 
 
@@ -42,12 +47,16 @@ def check_mae_loss(chk) -> None:
     Compared with `auxiliary.mae_loss` (the value, and the gradient into pred: masked patches
     only) on real walker-walk crops with the predictions of a real (untrained) ViT + MAE
     decoder, with random ones, with perfect ones, with a mask whose count varies per
-    sample, and with 10x10 patches of 3-channel frames. (The unbiased variance of MAE's own
-    code is accepted: it changes the loss by ~0.1 %.)"""
+    sample, on crops with patches of one colour (variance 0), and with 10x10 patches of
+    3-channel frames. (The unbiased variance of MAE's own code is accepted: it changes the
+    loss by ~0.1 %.)"""
     g, real = generator(), vit_outputs()
     crops, decoded, mask75, frames = real["crops"], real["decoded"], real["mask75"], walker_stacks()[:4, -3:]
     target = mae_target(crops, 12)
     uneven = torch.rand(8, 49, generator=g) < torch.linspace(0.2, 0.9, 8)[:, None]
+    walled = crops.clone()  # two patch rows of one colour, two more of one colour +- 1 grey level
+    walled[:, :, :24] = 100
+    walled[:, :, 24:48] = 100 + torch.randint(0, 2, walled[:, :, 24:48].shape, generator=g, dtype=torch.uint8)
     for case, obs, pred, mask, p in (
             ("8 real walker-walk crops, the predictions of an untrained ViT + MAE decoder, 75 % masked",
              crops, decoded, mask75, 12),
@@ -60,12 +69,19 @@ def check_mae_loss(chk) -> None:
              "exact on the visible patches and off by noise growing from sample 0 to 7 on the masked ones", crops,
              target + uneven[..., None] * torch.randn(target.shape, generator=g) * torch.linspace(0.5, 4, 8)[:, None, None],
              uneven, 12),
+            ("the same crops with a wall in their top half: 14 patches of one colour (variance 0) and 14 of one "
+             "colour +- 1 grey level, random predictions, 75 % masked", walled,
+             torch.randn(8, 49, 1296, generator=g), mask75, 12),
             ("the newest frames of 4 stacks (3 channels, 100x100), patch 10, random predictions, 75 % masked",
              frames, torch.randn(4, 100, 300, generator=g), random_masking(4, 100, 0.75)[1], 10)):
         want = mae_loss(obs, pred, mask, p)
         leaf, ref = pred.clone().requires_grad_(True), pred.clone().requires_grad_(True)
         ran, got = chk.call(case, obs.clone(), leaf, mask.clone(), p)
         if not ran or (loss := scalar(chk, case, "the loss", got)) is None:
+            continue
+        if not bool(torch.isfinite(loss)):
+            chk.fail(case, f"the loss is {loss.item()}: a patch of one colour has variance 0, so divide by "
+                     f"sqrt(var + 1e-6), not by the standard deviation alone")
             continue
         if not compare(chk, case, "the loss", loss, want.detach(), _mae_variants(obs, pred, mask, p),
                        atol=1e-6, rtol=3e-3):
