@@ -54,6 +54,11 @@ def pf_transposed(images, patch):
     return patchify(images, patch).transpose(1, 2)
 
 
+def pf_unfold_untransposed(images, patch):
+    """F.unfold's (B, C*p*p, N), channel-major, as it comes."""
+    return F.unfold(images.double(), patch, stride=patch).to(images.dtype)
+
+
 def pf_float_output(images, patch):
     return patchify(images.float(), patch)
 
@@ -102,6 +107,11 @@ def rm_round_count(b, n, ratio):
 def rm_floor_masked(b, n, ratio):
     """Rounds the masked count down instead of the kept count: 13 kept of 49 at 75 %."""
     return _masking(torch.rand(b, n), ratio, keep=n - int(ratio * n))
+
+
+def rm_keeps_ratio(b, n, ratio):
+    """Keeps int(N * ratio) tokens: the kept and masked counts swapped."""
+    return _masking(torch.rand(b, n), ratio, keep=int(n * ratio))
 
 
 def rm_inverted(b, n, ratio):
@@ -258,11 +268,13 @@ WRONG = [
     ("check_patchify", pf_plain_reshape, "plain reshape"),
     ("check_patchify", pf_transposed, "the transpose (B, patch*patch*C, N)"),
     ("check_patchify", pf_float_output, "keep dtype torch.uint8"),
+    ("check_patchify", pf_unfold_untransposed, "the tokens go on dim 1"),
     ("check_random_masking", rm_same_for_all, "the same mask in every sample"),
     ("check_random_masking", rm_coin_flips, "coin flip"),
     ("check_random_masking", rm_round_count, "count the kept tokens as MAE does"),
     ("check_random_masking", rm_floor_masked, "count the kept tokens as MAE does"),
     ("check_random_masking", rm_inverted, "inverted"),
+    ("check_random_masking", rm_keeps_ratio, "that keeps int(N * ratio)"),
     ("check_random_masking", rm_restore_is_shuffle, "inverse permutation"),
     ("check_random_masking", rm_numpy_rng, "torch.manual_seed"),
     ("check_random_masking", rm_python_loop, "no per-sample loop"),

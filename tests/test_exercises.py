@@ -212,3 +212,11 @@ def test_jupyter_kernel_error_output_is_one_line(tmp_path):
     assert len(errors) == 1 and len(errors[0].traceback) == 1 and "listed above" in errors[0].traceback[0]
     assert [o.output_type for o in stub] == ["error"] and len(stub[0].traceback) == 1
     assert stub[0].traceback[0].count("my_conv_sizes") == 1 and "not written yet" in stub[0].traceback[0]
+
+
+def test_two_numbers_that_differ_never_print_alike():
+    from minivitrl.checks._harness import fmt_pair
+
+    for want, got in ((0.000366294123, 0.000366294456), (1.0, 1.0 + 1e-12), (-2.5e-7, -2.5000001e-7), (3.0, 4.0)):
+        a, b = fmt_pair(want, got)
+        assert a != b and float(a) == pytest.approx(want, rel=1e-6) and float(b) == pytest.approx(got, rel=1e-6)

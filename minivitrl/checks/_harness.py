@@ -219,9 +219,10 @@ def gradients(out: torch.Tensor, inputs: dict, weight: torch.Tensor | None = Non
 
 
 def compare_grads(chk: Checker, case: str, got: dict, want: dict, hints: dict | None = None,
-                  atol: float = 1e-5, rtol: float = 1e-4) -> bool:
-    """Compare the gradients that reached each input with the library's. `hints` maps
-    (name, 'none' | 'leak' | 'differs') to what that usually means in this exercise."""
+                  atol: float = 1e-5, rtol: float = 1e-4, floor: float = 1e-7) -> bool:
+    """Compare the gradients that reached each input with the library's, elementwise within
+    atol x (the largest library gradient) + rtol x |library gradient|, and never tighter than
+    `floor`. `hints` maps (name, 'none' | 'leak' | 'differs') to what that usually means."""
     hints = hints or {}
     for name, w in want.items():
         g = got.get(name)
@@ -237,8 +238,7 @@ def compare_grads(chk: Checker, case: str, got: dict, want: dict, hints: dict | 
             chk.fail(case, f"the value is right, but no gradient reaches {name}"
                      + hints.get((name, "none"), ": something on its path is detached or not a torch op"))
             return False
-        scale = w.detach().abs().max().item()
-        if not bool(close(g, w, atol * max(1.0, scale), rtol).all()):
+        if not bool(close(g, w, max(atol * w.detach().abs().max().item(), floor), rtol).all()):
             chk.fail(case, f"the value is right, but the gradient with respect to {name} differs from the "
                      f"library's" + hints.get((name, "differs"), ": part of its path is detached (e.g. "
                                                                  "a .detach() or .item() inside the formula)"))

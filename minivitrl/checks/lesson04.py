@@ -11,8 +11,8 @@ from torch import nn
 from ..sac import Actor, actor_loss, alpha_loss, sac_target, tanh_gaussian
 from ..utils import soft_update
 from ._data import built
-from ._harness import (check, close, compare, compare_grads, generator, gradients, looks_like, same,
-                       scalar, shape_of)
+from ._harness import (check, close, compare, compare_grads, fmt_pair, generator, gradients, same, scalar,
+                       shape_of)
 
 LOG_2PI = math.log(2 * math.pi)
 
@@ -208,15 +208,6 @@ def _actor_variants(lp, q1, q2, alpha) -> dict:
     }
 
 
-def _policy_cases(g):
-    """(case, log_prob, q1, q2) of random values and of a real actor + critic."""
-    cases = [("hand-made batch of 4, alpha = 0.1", torch.tensor([[-1.0], [0.5], [2.0], [-3.0]]),
-              torch.tensor([[10.0], [5.0], [-3.0], [0.0]]), torch.tensor([[9.0], [6.0], [-4.0], [1.0]])),
-             ("B=256 random log pi and Q values", torch.randn(256, 1, generator=g) * 2,
-              torch.randn(256, 1, generator=g) * 5, torch.randn(256, 1, generator=g) * 5)]
-    return cases
-
-
 @check("actor loss")
 def check_actor_loss(chk) -> None:
     """fn(log_prob, q1, q2, alpha) -> scalar: mean over the batch of
@@ -231,24 +222,23 @@ def check_actor_loss(chk) -> None:
     mu, log_std = (x.detach() for x in agent.actor.gaussian(torch.randn(128, 5, generator=g)))
     noise, states = torch.randn(128, 2, generator=g), torch.randn(128, 5, generator=g)
     agent.critic.requires_grad_(False)
-    cases = [(*c, 0.1 if "0.1" in c[0] else 0.37) for c in _policy_cases(g)]
-    cases.append(("a real sac-state actor and critic on 128 states (gradients into the actor's mean and "
-                  "log-std through the action), alpha = 0.1", None, None, None, 0.1))
-    for case, lp, q1, q2, alpha_value in cases:
+    cases = [("hand-made batch of 4, alpha = 0.1", 0.1, (torch.tensor([[-1.0], [0.5], [2.0], [-3.0]]),
+                                                        torch.tensor([[10.0], [5.0], [-3.0], [0.0]]),
+                                                        torch.tensor([[9.0], [6.0], [-4.0], [1.0]]))),
+             ("B=256 random log pi and Q values, alpha = 0.37", 0.37,
+              (torch.randn(256, 1, generator=g) * 2, *(torch.randn(256, 1, generator=g) * 5 for _ in range(2)))),
+             ("a real sac-state actor and critic on 128 states (gradients into the actor's mean and log-std "
+              "through the action), alpha = 0.1", 0.1, None)]
+
+    def through_the_actor(m, s):  # log pi and Q as functions of the actor's (mu, log_std)
+        action, log_prob = tanh_gaussian(m, s, noise)
+        return (log_prob, *agent.critic(states, action))
+    for case, alpha_value, values in cases:
         log_alpha = torch.tensor(math.log(alpha_value), requires_grad=True)
-        leaves, ref_leaves = {}, {}
-        if lp is None:  # the real actor: log pi and Q are functions of (mu, log_std)
-            def forward(m, s):
-                action, log_prob = tanh_gaussian(m, s, noise)
-                return (log_prob, *agent.critic(states, action))
-            m_, s_, rm, rs = _leaf(mu), _leaf(log_std), _leaf(mu), _leaf(log_std)
-            args, ref_args = forward(m_, s_), forward(rm, rs)
-            leaves, ref_leaves = {"the actor's mean mu": m_, "the actor's log_std": s_}, {"the actor's mean mu": rm, "the actor's log_std": rs}
-        else:
-            args = tuple(_leaf(x) for x in (lp, q1, q2))
-            ref_args = tuple(_leaf(x) for x in (lp, q1, q2))
-            leaves = dict(zip(("log_prob", "q1", "q2"), args))
-            ref_leaves = dict(zip(("log_prob", "q1", "q2"), ref_args))
+        names = ("log_prob", "q1", "q2") if values else ("the actor's mean mu", "the actor's log_std")
+        leaves, ref_leaves = ({n: _leaf(x) for n, x in zip(names, values or (mu, log_std))} for _ in range(2))
+        args, ref_args = ((tuple(d.values()) if values else through_the_actor(*d.values()))
+                          for d in (leaves, ref_leaves))
         ran, got = chk.call(case, *args, log_alpha.exp())
         if not ran or (loss := scalar(chk, case, "the loss", got)) is None:
             continue
@@ -298,24 +288,19 @@ def check_alpha_loss(chk) -> None:
     random batches and on the log-probs of a real actor; no gradient may reach log_prob."""
     g = generator()
     actor = Actor(5, 6, 64)
+    mu, log_std = (x.detach() for x in actor.gaussian(torch.randn(128, 5, generator=g)))
+    noise = torch.randn(128, 6, generator=g)
     cases = [("hand-made batch of 4, alpha=0.1, target_entropy=-1 (1 action dim)",
               math.log(0.1), torch.tensor([[-1.5], [0.5], [2.0], [-3.0]]), -1.0),
              ("B=256 random log pi, alpha=1.5, target_entropy=-6", math.log(1.5),
-              torch.randn(256, 1, generator=g) * 3, -6.0)]
-    mu, log_std = (x.detach() for x in actor.gaussian(torch.randn(128, 5, generator=g)))
-    cases.append(("the log pi of a real actor (6 action dims, B=128), alpha=0.1, target_entropy=-6",
-                  math.log(0.1), None, -6.0))
-    noise = torch.randn(128, 6, generator=g)
+              torch.randn(256, 1, generator=g) * 3, -6.0),
+             ("the log pi of a real actor (6 action dims, B=128), alpha=0.1, target_entropy=-6",
+              math.log(0.1), None, -6.0)]
     for case, la, lp, target in cases:
-        leaves = {}
-        if lp is None:
-            def forward(m, s):
-                return tanh_gaussian(m, s, noise)[1]
-            m_, s_, rm, rs = _leaf(mu), _leaf(log_std), _leaf(mu), _leaf(log_std)
-            arg, ref_arg, leaves, ref_leaves = forward(m_, s_), forward(rm, rs), {"the actor's mean mu": m_}, {"the actor's mean mu": rm}
-        else:
-            arg, ref_arg = _leaf(lp), _leaf(lp)
-            leaves, ref_leaves = {"log_prob": arg}, {"log_prob": ref_arg}
+        name = "log_prob" if lp is not None else "the actor's mean mu"
+        leaf, ref_leaf = _leaf(lp if lp is not None else mu), _leaf(lp if lp is not None else mu)
+        leaves, ref_leaves = {name: leaf}, {name: ref_leaf}
+        arg, ref_arg = ((x if lp is not None else tanh_gaussian(x, log_std, noise)[1]) for x in (leaf, ref_leaf))
         log_alpha, ref_log_alpha = torch.tensor(la, requires_grad=True), torch.tensor(la, requires_grad=True)
         ran, got = chk.call(case, log_alpha, arg, target)
         if not ran or (loss := scalar(chk, case, "the loss", got)) is None:
@@ -334,7 +319,7 @@ def check_alpha_loss(chk) -> None:
                 "train the policy")
         if compare_grads(chk, case, got_g, want_g, hints={
                 ("log_alpha", "none"): ": alpha = log_alpha.exp() must carry the gradient (do not detach it)",
-                ("log_prob", "leak"): leak, ("the actor's mean mu", "leak"): leak}):
+                (name, "leak"): leak}):
             chk.ok()
 
 
@@ -404,9 +389,10 @@ def check_soft_update(chk) -> None:
         i = bad[0]
         w, got_v = wants[i].detach().flatten(), now[i].detach().flatten()
         j = int((~close(got_v, w, 1e-6, 1e-5)).nonzero()[0])
-        wrong.append((case, f"{names[i]} of target: expected {w[j].item():.6g} = {tau} * "
+        expected, got_s = fmt_pair(w[j].item(), got_v[j].item())
+        wrong.append((case, f"{names[i]} of target: expected {expected} = {tau} * "
                             f"{online[i].flatten()[j].item():.6g} + {1 - tau:g} * {old[i].flatten()[j].item():.6g}, "
-                            f"got {got_v[j].item():.6g}; {len(bad)} of {len(now)} tensors differ", matches,
+                            f"got {got_s}; {len(bad)} of {len(now)} tensors differ", matches,
                       isinstance(got, nn.Module)))
     # One mistake explains every failing case (at tau = 1 the swapped form leaves target as it was).
     common = set.intersection(*(m for _, _, m, _ in wrong)) if wrong else set()

@@ -43,6 +43,8 @@ def check_patchify(chk) -> None:
             "the transpose (B, patch*patch*C, N): the tokens go on dim 1": want.transpose(1, 2)}
         if compare(chk, case, "the patches", got, want, variants, atol=1e-6, rtol=0, dtype_matters=True):
             chk.ok()
+        elif isinstance(got, torch.Tensor) and got.shape == want.transpose(1, 2).shape and "looks like" not in chk.failures[-1]:
+            chk.failures[-1] += "; the tokens go on dim 1: (B, N, patch*patch*C)"
 
 
 def _mask_problem(b, n, ratio, got) -> str:
@@ -63,6 +65,9 @@ def _mask_problem(b, n, ratio, got) -> str:
         elif (ids_keep.dim() == 2 and len(ids_keep) == b and ids_keep.dtype == torch.long and 0 < ids_keep.shape[1]
               and bool(mask.gather(1, ids_keep.clamp(0, n - 1)).all())):
             hint = "; the mask is inverted: True means masked"
+        elif int(counts[0]) == n - int(n * ratio) and keep != n - int(n * ratio):
+            hint = (f"; that keeps int(N * ratio) = {int(n * ratio)} tokens: the kept count is int(N * (1 - ratio)) = "
+                    f"{keep}, the masked tokens the rest")
         elif int(counts[0]) in (round(ratio * n), int(ratio * n), n - round(n * (1 - ratio))):
             hint = (f"; count the kept tokens as MAE does, num_keep = int({n} * (1 - {ratio})) = {keep}, and "
                     f"mask the rest")

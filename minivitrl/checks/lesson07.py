@@ -91,7 +91,7 @@ def check_mae_loss(chk) -> None:
                      "the encoder learn through it")
             continue
         if compare_grads(chk, case, gradients(loss, {"pred": leaf}), gradients(mae_loss(obs, ref, mask, p), {"pred": ref}),
-                         atol=1e-6, rtol=3e-3, hints={("pred", "differs"): ": only the masked patches' predictions "
+                         atol=1e-3, rtol=3e-3, floor=3e-8, hints={("pred", "differs"): ": only the masked patches' predictions "
                                                       "may receive gradient, each 2 (p - t) / (D |M|)"}):
             chk.ok()
 
