@@ -28,6 +28,15 @@ def fs_padded_array(frames, k):
     return [padded[t: t + k].reshape(-1, *frames[0].shape[1:]) for t in range(len(frames))]
 
 
+def fs_running_list(frames, k):
+    window, out = [frames[0]] * k, []
+    for t, f in enumerate(frames):
+        if t:
+            window = window[1:] + [f]
+        out.append(np.concatenate(window))
+    return out
+
+
 def fs_newest_first(frames, k):
     return [np.concatenate([frames[max(i, 0)] for i in range(t, t - k, -1)]) for t in range(len(frames))]
 
@@ -78,6 +87,15 @@ def rs_float32_sum(env, action, repeat):
         if ts.last():
             break
     return np.float32(np.sum(np.array(rewards, dtype=np.float32))), ts, len(rewards)
+
+
+def rs_list_then_sum(env, action, repeat):
+    steps = []
+    while len(steps) < repeat:
+        steps.append(env.step(action))
+        if steps[-1].last():
+            break
+    return sum(ts.reward for ts in steps), steps[-1], len(steps)
 
 
 def rs_last_frame_reward(env, action, repeat):
@@ -171,6 +189,11 @@ def df_numpy_flags(ts):
     return np.bool_(ts.last() and ts.discount == 0.0), np.bool_(ts.last() and ts.discount > 0.0)
 
 
+def df_list_from_step_type(ts):
+    last = ts.step_type.last()
+    return [last and float(ts.discount) == 0.0, last and float(ts.discount) != 0.0]
+
+
 def df_time_limit_terminates(ts):
     return ts.last(), False
 
@@ -197,9 +220,9 @@ def df_discount_not_flags(ts):
 
 
 CORRECT = {
-    "check_frame_stack": [fs_library, fs_clamped_indices, fs_padded_array],
-    "check_repeat_step": [repeat_step, rs_while_loop, rs_float32_sum],
-    "check_done_flags": [done_flags, df_step_type, df_numpy_flags],
+    "check_frame_stack": [fs_library, fs_clamped_indices, fs_padded_array, fs_running_list],
+    "check_repeat_step": [repeat_step, rs_while_loop, rs_float32_sum, rs_list_then_sum],
+    "check_done_flags": [done_flags, df_step_type, df_numpy_flags, df_list_from_step_type],
 }
 
 WRONG = [

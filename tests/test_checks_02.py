@@ -90,6 +90,14 @@ def vs_sets(step_in_episode, size, ptr, capacity, k):
     return torch.tensor(sorted(slots, reverse=True), dtype=torch.long)
 
 
+def vs_full_capacity_mask(step_in_episode, size, ptr, capacity, k):
+    ok = torch.zeros(capacity, dtype=torch.bool)
+    ok[:size] = step_in_episode[:size] > 0
+    if size == capacity:
+        ok[(torch.arange(ptr, ptr + k)) % capacity] = False
+    return ok.nonzero().flatten()
+
+
 def vs_keeps_oldest(step_in_episode, size, ptr, capacity, k):
     return torch.nonzero(step_in_episode[:size] > 0).squeeze(1)
 
@@ -142,7 +150,7 @@ def vs_nonzero_2d(step_in_episode, size, ptr, capacity, k):
 
 CORRECT = {
     "check_stack_indices": [stack_indices, si_walk_back, si_max_of_episode_start, si_per_slot_loop],
-    "check_valid_slots": [valid_slots, vs_mask_then_drop, vs_sets],
+    "check_valid_slots": [valid_slots, vs_mask_then_drop, vs_sets, vs_full_capacity_mask],
 }
 
 WRONG = [

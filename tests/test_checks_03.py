@@ -121,6 +121,13 @@ def cs_closed_form(image_size, layers=4):
     return [first - 2 * i for i in range(layers)]
 
 
+def cs_recursive(image_size, layers=4, stride=2):
+    if layers == 0:
+        return []
+    side = (image_size - 3) // stride + 1
+    return [side] + cs_recursive(side, layers - 1, 1)
+
+
 def cs_halving(image_size, layers=4):
     sides = [image_size // 2 - 1]
     for _ in range(layers - 1):
@@ -182,7 +189,7 @@ def cs_float_ints(image_size, layers=4):
 
 CORRECT = {
     "check_random_crop": [random_crop, rc_advanced_indexing, rc_floor_of_uniform, rc_gather],
-    "check_conv_sizes": [conv_sides, cs_floor, cs_closed_form],
+    "check_conv_sizes": [conv_sides, cs_floor, cs_closed_form, cs_recursive],
 }
 
 WRONG = [

@@ -134,6 +134,11 @@ def st_no_grad(r, nd, q1, q2, lp, alpha, gamma):
         return torch.addcmul(r, nd, torch.minimum(q1, q2) - alpha * lp, value=gamma)
 
 
+def st_where_terminated(r, nd, q1, q2, lp, alpha, gamma):
+    """Another reading of not_done: bootstrap where it is 1, the reward alone where it is 0."""
+    return torch.where(nd > 0, r + gamma * (torch.min(q1, q2) - alpha * lp), r)
+
+
 def st_max_of_critics(r, nd, q1, q2, lp, alpha, gamma):
     return r + gamma * nd * (torch.max(q1, q2) - alpha * lp)
 
@@ -191,6 +196,11 @@ def al_expanded(log_prob, q1, q2, alpha):
     return a * log_prob.mean() - torch.stack([q1, q2]).amin(0).mean()
 
 
+def al_float_alpha(log_prob, q1, q2, alpha):
+    """alpha as a Python float: detached too."""
+    return alpha.item() * log_prob.mean() - torch.min(q1, q2).mean()
+
+
 def al_alpha_not_detached(log_prob, q1, q2, alpha):
     return (alpha * log_prob - torch.min(q1, q2)).mean()
 
@@ -239,6 +249,11 @@ def tl_negated(log_alpha, log_prob, target_entropy):
 
 def tl_mean_first(log_alpha, log_prob, target_entropy):
     return log_alpha.exp() * (-log_prob.detach().mean() - target_entropy)
+
+
+def tl_entropy_form(log_alpha, log_prob, target_entropy):
+    entropy = -log_prob.detach()
+    return (log_alpha.exp() * (entropy - target_entropy)).mean()
 
 
 def tl_sign_flipped(log_alpha, log_prob, target_entropy):
@@ -336,9 +351,9 @@ def su_tau_on_both(net, target, tau):
 
 CORRECT = {
     "check_tanh_gaussian": [tanh_gaussian, tg_distributions, tg_stable_softplus, tg_transformed],
-    "check_sac_target": [sac_target, st_stack_min, st_no_grad],
-    "check_actor_loss": [actor_loss, al_minimum, al_expanded],
-    "check_alpha_loss": [alpha_loss, tl_negated, tl_mean_first],
+    "check_sac_target": [sac_target, st_stack_min, st_no_grad, st_where_terminated],
+    "check_actor_loss": [actor_loss, al_minimum, al_expanded, al_float_alpha],
+    "check_alpha_loss": [alpha_loss, tl_negated, tl_mean_first, tl_entropy_form],
     "check_soft_update": [soft_update, su_loop_lerp, su_state_dict, su_data_mul_add],
 }
 

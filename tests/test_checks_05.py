@@ -31,6 +31,12 @@ def op_generators(agent):
             "critic": itertools.chain(agent.encoder.parameters(), agent.critic.parameters())}
 
 
+def op_from_the_agents_optimisers(agent):
+    """Read off the optimisers the agent built (from the library's own optimizer_params)."""
+    opts = agent.optimizers()
+    return {name: [p for g in opts[name].param_groups for p in g["params"]] for name in ("critic", "actor", "alpha")}
+
+
 def op_encoder_in_actor(agent):
     return {"critic": [*agent.critic.parameters(), *agent.encoder.parameters()],
             "actor": [*agent.actor.parameters(), *agent.actor_projection.parameters(), *agent.encoder.parameters()],
@@ -176,7 +182,7 @@ def cp_shifted_next(obs, next_obs, size=84, generator=None):
 
 
 CORRECT = {
-    "check_optimizer_params": [optimizer_params, op_named, op_generators],
+    "check_optimizer_params": [optimizer_params, op_named, op_generators, op_from_the_agents_optimisers],
     "check_crop_pair": [crop_pair, cp_one_batch, cp_own_gather, cp_next_first],
 }
 

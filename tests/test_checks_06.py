@@ -90,6 +90,14 @@ def rm_topk(b, n, ratio):
     return ids_shuffle[:, :keep], ids_restore >= keep, ids_restore
 
 
+def rm_multinomial(b, n, ratio):
+    """A random permutation per row by sampling all n tokens without replacement."""
+    keep = int(n * (1 - ratio))
+    ids_shuffle = torch.multinomial(torch.ones(b, n), n)
+    ids_restore = ids_shuffle.argsort(1)
+    return ids_shuffle[:, :keep], ids_restore >= keep, ids_restore
+
+
 def rm_same_for_all(b, n, ratio):
     return _masking(torch.rand(1, n).expand(b, n), ratio)
 
@@ -257,7 +265,7 @@ def at_value_detached(qkv, heads):
 
 CORRECT = {
     "check_patchify": [patchify, pf_permute, pf_unfold, pf_tensor_unfold],
-    "check_random_masking": [random_masking, rm_randperm_rows, rm_topk],
+    "check_random_masking": [random_masking, rm_randperm_rows, rm_topk, rm_multinomial],
     "check_attention": [attention, at_manual, at_einsum, at_loop_over_heads],
 }
 

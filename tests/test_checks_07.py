@@ -203,6 +203,13 @@ def nce_einsum_log_softmax(q, k, W):
     return logits, -torch.log_softmax(logits, 1).diagonal().mean()
 
 
+def nce_gather_log_softmax(q, k, W):
+    logits = q @ W @ k.T
+    logits = logits - logits.detach().max(dim=1, keepdim=True).values
+    labels = torch.arange(len(q))
+    return logits, -torch.log_softmax(logits, 1).gather(1, labels[:, None]).mean()
+
+
 def nce_no_row_max(q, k, W):
     logits = q @ W @ k.T
     return logits, F.cross_entropy(logits, torch.arange(len(q)))
@@ -261,7 +268,7 @@ def nce_w_detached(q, k, W):
 CORRECT = {
     "check_mae_loss": [mae_loss, ml_weighted_sum, ml_unbiased_variance, ml_mse_loss_on_masked],
     "check_data2vec_target": [data2vec_target, dv_layer_norm_module, dv_manual, dv_detach_after],
-    "check_info_nce": [info_nce, nce_logsumexp, nce_einsum_log_softmax],
+    "check_info_nce": [info_nce, nce_logsumexp, nce_einsum_log_softmax, nce_gather_log_softmax],
 }
 
 WRONG = [

@@ -105,7 +105,7 @@ def test_every_check_is_tested_both_ways():
     names = set(checks.__all__) - {"CheckFailed"}
     assert set(CORRECT) == names and {c for c, _, _ in WRONG} == names
     for check in names:
-        assert len(CORRECT[check]) >= 3, f"{check}: test it on the library's function and 2+ rewrites"
+        assert len(CORRECT[check]) >= 4, f"{check}: test it on the library's function and 3+ rewrites"
         assert sum(c == check for c, _, _ in WRONG) >= 6, f"{check}: name at least 6 wrong variants"
 
 

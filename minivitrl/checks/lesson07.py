@@ -202,9 +202,10 @@ def check_info_nce(chk) -> None:
     the mean over rows i of -log softmax_j(logits[i, j]) at j = i (positives on the diagonal).
 
     Compared with `auxiliary.info_nce` (values, and the gradients into q and W) on a
-    hand-made batch, on the queries and keys of a real ViT + contrastive head for two random
-    crops of walker-walk stacks with a non-symmetric W, and on logits in the thousands (a W
-    that has grown), where exp() overflows unless the row max is subtracted first."""
+    hand-made batch and on the queries and keys of a real ViT + contrastive head for two
+    random crops of walker-walk stacks with a non-symmetric W; then (values only) on logits
+    in the thousands (a W that has grown), where exp() overflows unless the row max is
+    subtracted first."""
     stacks, g = walker_stacks(), generator()
     encoder, task = ViTEncoder(), Contrastive(batch_size=len(stacks))
     with torch.no_grad():
@@ -245,6 +246,8 @@ def check_info_nce(chk) -> None:
             chk.fail(case, "the loss is not differentiable in q and W (no .detach(), no numpy)")
             continue
         rq, rw = q.clone().requires_grad_(True), W.clone().requires_grad_(True)
-        if compare_grads(chk, case, gradients(loss, {"q": q_, "W": w_}),
+        if "thousands" in case:  # the loss is ~1e-7, float32's resolution: its gradient is noise
+            chk.ok()
+        elif compare_grads(chk, case, gradients(loss, {"q": q_, "W": w_}),
                          gradients(info_nce(rq, k, rw)[1], {"q": rq, "W": rw}), atol=1e-5, rtol=1e-3):
             chk.ok()
