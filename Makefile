@@ -30,8 +30,9 @@ test: setup
 exercises: setup
 	$(PY) tools/make_exercises.py
 
+# JupyterLab on the repo root: notebooks/, exercises/, solutions/ and docs/ side by side
 lab: setup
-	$(VENV)/bin/jupyter lab notebooks
+	$(VENV)/bin/jupyter lab --ServerApp.root_dir="$(CURDIR)" $(if $(filter 0,$(shell id -u)),--allow-root)
 
 bench: setup
 	$(PY) -m minivitrl bench

@@ -17,4 +17,5 @@ dependencies:
       - nbval>=0.10
       - jupyterlab>=4
       - ipywidgets>=8
+      - playwright>=1.40
       - -e .

@@ -92,8 +92,12 @@ def _save_checkpoint(path: Path, state: dict) -> None:
     os.replace(tmp, path)  # atomic: a crash mid-save leaves the previous checkpoint intact
 
 
-def train(cfg: Config | None = None, resume: bool = False, progress: bool = True) -> Path:
-    """Train `cfg.method` on `cfg.task`; returns the run folder. See module docstring."""
+def train(cfg: Config | None = None, resume: bool = False, progress: bool = True,
+          callback=None) -> Path:
+    """Train `cfg.method` on `cfg.task`; returns the run folder. See module docstring.
+
+    `callback(row)`, if given, gets each evaluation's log row as it is written (the live
+    learning curve of `widgets.train_live`)."""
     cfg = cfg or make_config()
     run_dir = Path(cfg.out)
     ckpt_path = run_dir / "checkpoint.pt"
@@ -145,9 +149,12 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
     def run_eval():
         nonlocal next_eval
         returns = evaluate(agent, eval_env, cfg.eval_episodes)
-        log.write({"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
-                   "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
-                   "wall_time": round(elapsed + time.perf_counter() - t0, 2)})
+        row = {"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
+               "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
+               "wall_time": round(elapsed + time.perf_counter() - t0, 2)}
+        log.write(row)
+        if callback is not None:
+            callback(row)
         next_eval = step + cfg.eval_every
         bar.set_postfix(eval=f"{np.mean(returns):.0f}", refresh=False)
         return returns

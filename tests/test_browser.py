@@ -1,0 +1,147 @@
+"""A widget lesson in a real JupyterLab, driven by headless Chromium (issue 9).
+
+JupyterLab serves a copy of lesson 03 from a temporary folder (token off, smoke budget);
+Chromium runs all its cells, the test moves one of the crop explorer's sliders and checks
+that the displayed image changed and that no cell errored. A screenshot of the page is
+saved in the test's temporary folder. `.ci/run` installs Chromium (Debian's `chromium`);
+playwright comes with the `dev` extra.
+"""
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+LESSON = "03_augmentation_and_cnn.ipynb"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+# No network here: without the background-networking flags Chromium keeps dialling out.
+FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_lab(folder: Path, port: int) -> subprocess.Popen:
+    """JupyterLab on `folder`, no token, the lessons' kernel at the smoke budget."""
+    state = folder.parent / "jupyter"
+    env = dict(os.environ, MINIVITRL_BUDGET="smoke", JUPYTER_CONFIG_DIR=str(state / "config"),
+               JUPYTER_RUNTIME_DIR=str(state / "runtime"),
+               PYTHONPATH=os.pathsep.join([str(ROOT), *filter(None, [os.environ.get("PYTHONPATH")])]))
+    cmd = [sys.executable, "-m", "jupyterlab", "--no-browser", f"--port={port}", "--ServerApp.ip=127.0.0.1",
+           "--IdentityProvider.token=", "--ServerApp.disable_check_xsrf=True", "--allow-root",
+           f"--ServerApp.root_dir={folder}", "--LabApp.expose_app_in_browser=True",
+           f"--LabApp.workspaces_dir={state / 'workspaces'}", f"--LabApp.user_settings_dir={state / 'settings'}"]
+    log = open(folder.parent / "jupyterlab.log", "w")
+    proc = subprocess.Popen(cmd, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+    deadline = time.time() + 90
+    while time.time() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError(f"JupyterLab exited: {(folder.parent / 'jupyterlab.log').read_text()[-2000:]}")
+        try:
+            urllib.request.urlopen(f"http://127.0.0.1:{port}/api/status", timeout=2)
+            return proc
+        except OSError:
+            time.sleep(0.5)
+    stop(proc)
+    raise RuntimeError("JupyterLab did not answer within 90 s")
+
+
+def stop(proc: subprocess.Popen) -> None:
+    """Stop the server we started and its kernels (its own process group)."""
+    try:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=20)
+    except (ProcessLookupError, subprocess.TimeoutExpired):
+        os.killpg(proc.pid, signal.SIGKILL)
+
+
+RUN_ALL = """async () => {
+  const app = window.jupyterapp;
+  await app.restored;
+  let panel = null;
+  for (let i = 0; i < 600 && !(panel && panel.sessionContext); i++) {
+    panel = app.shell.currentWidget;
+    await new Promise(r => setTimeout(r, 100));
+  }
+  await panel.context.ready;
+  await panel.sessionContext.ready;
+  await app.commands.execute('notebook:run-all-cells');
+  while (panel.sessionContext.session.kernel.status !== 'idle') await new Promise(r => setTimeout(r, 200));
+  return JSON.stringify(panel.content.model.toJSON());
+}"""
+
+
+def launch(playwright, profile: Path):
+    return playwright.chromium.launch_persistent_context(
+        str(profile), executable_path=CHROMIUM, headless=True, args=FLAGS,
+        viewport={"width": 1280, "height": 1000})
+
+
+def run_lesson(page, port: int, name: str) -> dict:
+    """Open `name` in JupyterLab, run all its cells; return the notebook as nbformat JSON."""
+    page.goto(f"http://127.0.0.1:{port}/lab/tree/{name}")
+    page.wait_for_function("window.jupyterapp !== undefined", timeout=60_000)
+    return json.loads(page.evaluate(RUN_ALL))
+
+
+def errors(notebook: dict) -> list[str]:
+    return [f"cell {i}: {o.get('ename')}: {o.get('evalue')}" for i, c in enumerate(notebook["cells"])
+            for o in c.get("outputs", []) if o["output_type"] == "error"]
+
+
+def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[dev]')")
+    if CHROMIUM is None:
+        pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)")
+    folder = tmp_path / "lab"
+    folder.mkdir()
+    shutil.copy(ROOT / "notebooks" / LESSON, folder / LESSON)
+    port = free_port()
+    server = start_lab(folder, port)
+    try:
+        with sync_api.sync_playwright() as p:
+            browser = launch(p, tmp_path / "profile")
+            page = browser.new_page()
+            page.set_default_timeout(60_000)
+            notebook = run_lesson(page, port, LESSON)
+            code = [c for c in notebook["cells"] if c["cell_type"] == "code"]
+            assert errors(notebook) == []
+            assert all(c["execution_count"] for c in code), "a cell did not run"
+
+            image = page.locator("img.widget-image").first   # the crop explorer's figure
+            image.scroll_into_view_if_needed()
+            page.wait_for_function("document.querySelector('img.widget-image').naturalWidth > 0")
+            before_src, before = image.get_attribute("src"), image.screenshot()
+            readout = page.locator(".widget-slider .widget-readout").first
+            value = readout.inner_text()
+            handle = page.locator(".widget-slider .noUi-handle").first
+            box = handle.bounding_box()
+            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+            page.mouse.down()
+            page.mouse.move(box["x"] + 120, box["y"] + box["height"] / 2, steps=8)
+            page.mouse.up()
+            page.wait_for_function(f"document.querySelector('img.widget-image').src !== {json.dumps(before_src)}",
+                                   timeout=30_000)
+            time.sleep(0.5)
+            after = image.screenshot()
+            page.screenshot(path=str(tmp_path / "jupyterlab.png"), full_page=False)
+            assert readout.inner_text() != value, "the slider did not move"
+            assert after != before, "the image was replaced by an identical one"
+            assert errors(json.loads(page.evaluate(
+                "JSON.stringify(window.jupyterapp.shell.currentWidget.content.model.toJSON())"))) == []
+            browser.close()
+    finally:
+        stop(server)
+    assert (tmp_path / "jupyterlab.png").stat().st_size > 10_000
