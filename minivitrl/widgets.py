@@ -228,9 +228,12 @@ class LiveCurve:
         self.title, self.rows, self.steps, self.handle = title, list(rows), steps, None
 
     def __call__(self, row: dict) -> None:
+        self.rows = [r for r in self.rows if r["step"] < row["step"]] + [row]  # a resume re-evaluates
+        self.show()
+
+    def show(self) -> None:
         from IPython.display import Image, display
 
-        self.rows = [r for r in self.rows if r["step"] < row["step"]] + [row]  # a resume re-evaluates
         image = Image(png(self.figure()))
         if self.handle is None:
             self.handle = display(image, display_id=True)
@@ -284,7 +287,7 @@ def train_live(cfg) -> Path:
         if previous.eval and previous.eval[-1]["step"] >= cfg.steps:
             print(f"{out} holds the finished run ({cfg.steps:,} agent steps, "
                   f"{previous.eval[-1]['wall_time'] / 60:.1f} min of training): loaded, not retrained")
-            LiveCurve(previous.label, previous.eval, cfg.steps)(previous.eval[-1])
+            LiveCurve(previous.label, previous.eval, cfg.steps).show()
             return out
         if not (out / "checkpoint.pt").exists():  # stopped before its first checkpoint: nothing to keep
             print(f"{out} stopped before its first checkpoint: starting it again")
@@ -293,9 +296,14 @@ def train_live(cfg) -> Path:
         else:
             print(f"continuing {out} from its last checkpoint (step {previous.eval[-1]['step']:,})")
     curve = LiveCurve(f"{cfg.method} {cfg.task} s{cfg.seed}", previous.eval if previous else (), cfg.steps)
+    if curve.rows:
+        curve.show()  # the evaluations so far, until the next one
     try:
         train(cfg, resume=previous is not None, callback=curve)
     except KeyboardInterrupt:
+        if not (out / "checkpoint.pt").exists():
+            raise Interrupted("Interrupted before the run's first checkpoint (written after its first "
+                              "evaluation): nothing to continue yet; run this cell again to start it.") from None
         at = curve.rows[-1]["step"] if curve.rows else 0
         raise Interrupted(
             f"Interrupted. {out} keeps its checkpoint from the last evaluation (agent step {at:,} "

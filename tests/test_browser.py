@@ -96,6 +96,14 @@ def run_lesson(page, port: int, name: str) -> dict:
     return json.loads(page.evaluate(RUN_ALL))
 
 
+def dismiss_news(page) -> None:
+    """Answer JupyterLab's "notified about news?" toast, which would cover part of the page."""
+    try:
+        page.get_by_role("button", name="No", exact=True).first.click(timeout=2_000)
+    except Exception:  # not shown (yet): nothing covers the page
+        pass
+
+
 def errors(notebook: dict) -> list[str]:
     return [f"cell {i}: {o.get('ename')}: {o.get('evalue')}" for i, c in enumerate(notebook["cells"])
             for o in c.get("outputs", []) if o["output_type"] == "error"]
@@ -119,6 +127,7 @@ def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
             code = [c for c in notebook["cells"] if c["cell_type"] == "code"]
             assert errors(notebook) == []
             assert all(c["execution_count"] for c in code), "a cell did not run"
+            dismiss_news(page)
 
             image = page.locator("img.widget-image").first   # the crop explorer's figure
             image.scroll_into_view_if_needed()

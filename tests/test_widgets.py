@@ -134,6 +134,19 @@ def test_train_live_continues_an_interrupted_run_and_loads_a_finished_one(tmp_pa
     assert "loaded, not retrained" in capsys.readouterr().out
 
 
+def test_train_live_starts_again_a_run_stopped_before_its_first_checkpoint(tmp_path, capsys):
+    cfg = mv.make_config("smoke", out=str(tmp_path / "run"), **FAST)
+
+    def stop(row):
+        raise KeyboardInterrupt                               # during the step-0 evaluation
+    with pytest.raises(KeyboardInterrupt):
+        mv.train(cfg, progress=False, callback=stop)
+    assert (tmp_path / "run" / "metrics.csv").exists() and not (tmp_path / "run" / "checkpoint.pt").exists()
+    out = widgets.train_live(cfg)
+    assert "starting it again" in capsys.readouterr().out
+    assert [r["step"] for r in load_run(out).eval] == [0, 125, 250]
+
+
 def test_train_live_refuses_other_settings_and_start_over_deletes_only_runs(tmp_path, capsys):
     cfg = mv.make_config("smoke", out=str(tmp_path / "run"), **FAST)
     widgets.train_live(cfg)
