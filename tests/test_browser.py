@@ -54,32 +54,47 @@ def start_lab(folder: Path, port: int) -> subprocess.Popen:
             return proc
         except OSError:
             time.sleep(0.5)
-    stop(proc)
+    stop(proc, folder)
     raise RuntimeError("JupyterLab did not answer within 90 s")
 
 
-def stop(proc: subprocess.Popen) -> None:
-    """Stop the server we started and its kernels (its own process group)."""
+def stop(proc: subprocess.Popen, folder: Path) -> None:
+    """Stop the server we started (SIGTERM: it shuts its kernels down), then any kernel of
+    this server still running: kernels run in sessions of their own, found by their
+    connection files in this test's runtime folder."""
     try:
         os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=20)
-    except (ProcessLookupError, subprocess.TimeoutExpired):
+        proc.wait(timeout=60)
+    except ProcessLookupError:
+        pass
+    except subprocess.TimeoutExpired:
         os.killpg(proc.pid, signal.SIGKILL)
+    runtime = str(folder.parent / "jupyter" / "runtime").encode()
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            if runtime in cmdline.read_bytes():
+                os.kill(int(cmdline.parent.name), signal.SIGKILL)
+        except OSError:  # gone meanwhile
+            pass
 
 
-RUN_ALL = """async () => {
-  const app = window.jupyterapp;
-  await app.restored;
-  let panel = null;
-  for (let i = 0; i < 600 && !(panel && panel.sessionContext); i++) {
-    panel = app.shell.currentWidget;
-    await new Promise(r => setTimeout(r, 100));
-  }
-  await panel.context.ready;
-  await panel.sessionContext.ready;
-  await app.commands.execute('notebook:run-all-cells');
-  while (panel.sessionContext.session.kernel.status !== 'idle') await new Promise(r => setTimeout(r, 200));
-  return JSON.stringify(panel.content.model.toJSON());
+RUN_ALL = """async (seconds) => {
+  const runAll = async () => {
+    const app = window.jupyterapp;
+    await app.restored;
+    let panel = null;
+    for (let i = 0; i < 600 && !(panel && panel.sessionContext); i++) {
+      panel = app.shell.currentWidget;
+      await new Promise(r => setTimeout(r, 100));
+    }
+    await panel.context.ready;
+    await panel.sessionContext.ready;
+    await app.commands.execute('notebook:run-all-cells');
+    while (panel.sessionContext.session.kernel.status !== 'idle') await new Promise(r => setTimeout(r, 200));
+    return JSON.stringify(panel.content.model.toJSON());
+  };
+  const late = new Promise((_, fail) => setTimeout(() => fail(new Error(`cells still running after ${seconds} s`)), seconds * 1000));
+  return Promise.race([late, runAll()]);
 }"""
 
 
@@ -89,11 +104,11 @@ def launch(playwright, profile: Path):
         viewport={"width": 1280, "height": 1000})
 
 
-def run_lesson(page, port: int, name: str) -> dict:
+def run_lesson(page, port: int, name: str, seconds: int = 300) -> dict:
     """Open `name` in JupyterLab, run all its cells; return the notebook as nbformat JSON."""
     page.goto(f"http://127.0.0.1:{port}/lab/tree/{name}")
     page.wait_for_function("window.jupyterapp !== undefined", timeout=60_000)
-    return json.loads(page.evaluate(RUN_ALL))
+    return json.loads(page.evaluate(RUN_ALL, seconds))
 
 
 def dismiss_news(page) -> None:
@@ -152,5 +167,5 @@ def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
                 "JSON.stringify(window.jupyterapp.shell.currentWidget.content.model.toJSON())"))) == []
             browser.close()
     finally:
-        stop(server)
+        stop(server, folder)
     assert (tmp_path / "jupyterlab.png").stat().st_size > 10_000
