@@ -271,6 +271,11 @@ def start_over(out) -> None:
     print(f"deleted {out}")
 
 
+def checkpoint_step(out: Path) -> int:
+    """The agent step a run's checkpoint holds (memory-mapped: the replay buffer is not read)."""
+    return torch.load(out / "checkpoint.pt", mmap=True, weights_only=False)["step"]
+
+
 def train_live(cfg) -> Path:
     """`train(cfg)` for a notebook cell (lessons 04-05): the progress bar with the last
     evaluation, a learning curve redrawn at each evaluation, and a run that continues from
@@ -294,7 +299,7 @@ def train_live(cfg) -> Path:
             shutil.rmtree(out)
             previous = None
         else:
-            print(f"continuing {out} from its last checkpoint (step {previous.eval[-1]['step']:,})")
+            print(f"continuing {out} from its last checkpoint (agent step {checkpoint_step(out):,})")
     curve = LiveCurve(f"{cfg.method} {cfg.task} s{cfg.seed}", previous.eval if previous else (), cfg.steps)
     if curve.rows:
         curve.show()  # the evaluations so far, until the next one
@@ -304,10 +309,9 @@ def train_live(cfg) -> Path:
         if not (out / "checkpoint.pt").exists():
             raise Interrupted("Interrupted before the run's first checkpoint (written after its first "
                               "evaluation): nothing to continue yet; run this cell again to start it.") from None
-        at = curve.rows[-1]["step"] if curve.rows else 0
         raise Interrupted(
-            f"Interrupted. {out} keeps its checkpoint from the last evaluation (agent step {at:,} "
-            f"of {cfg.steps:,}): run this cell again to continue from there, or call "
+            f"Interrupted. {out} keeps its checkpoint from the last evaluation (agent step "
+            f"{checkpoint_step(out):,} of {cfg.steps:,}): run this cell again to continue from there, or call "
             f"mv.widgets.start_over({str(out)!r}) to delete the run and train from scratch.") from None
     print(f"trained {cfg.steps:,} agent steps; this cell took {(time.perf_counter() - started) / 60:.1f} min")
     return out
