@@ -19,4 +19,5 @@ dependencies:
       - jupyterlab>=4
       - ipywidgets>=8
       - ray>=2.40
+      - playwright>=1.40
       - -e .

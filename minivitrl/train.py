@@ -223,13 +223,15 @@ def _env_kwargs(cfg: Config) -> dict:
 
 # --- the loop ----------------------------------------------------------------------------
 
-def train(cfg: Config | None = None, resume: bool = False, progress: bool = True) -> Path:
+def train(cfg: Config | None = None, resume: bool = False, progress: bool = True,
+          callback=None) -> Path:
     """Train `cfg.method` on `cfg.task`; returns the run folder. See the module docstring.
 
     resume=True continues the run in `cfg.out` (a restartable one starts again); `cfg` must
     equal its config.json but for RESUMABLE_FIELDS. Raises a MinivitrlError for what a user
     can fix: a bad config or a foreign or damaged run folder before anything is written, a
-    NaN loss (TrainingDiverged) with the last good checkpoint kept.
+    NaN loss (TrainingDiverged) with the last good checkpoint kept. `callback(row)`, if given,
+    gets each evaluation's log row as it is written (the live curve of `widgets.train_live`).
     """
     cfg = (cfg or make_config()).validate()
     run_dir = Path(cfg.out or Path("runs") / cfg.run_name)
@@ -304,9 +306,12 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
     def run_eval():
         nonlocal last_eval
         returns = evaluate(agent, eval_env, cfg.eval_episodes)
-        log.write({"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
-                   "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
-                   "wall_time": round(elapsed + time.perf_counter() - t0, 2)})
+        row = {"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
+               "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
+               "wall_time": round(elapsed + time.perf_counter() - t0, 2)}
+        log.write(row)
+        if callback is not None:
+            callback(row)
         last_eval = step
         bar.set_postfix(eval=f"{np.mean(returns):.0f}", refresh=False)
         return returns
