@@ -51,6 +51,7 @@ from .utils import numpy_state, numpy_state_tuple, rng_states, set_rng_states, s
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
 CHECKPOINT_FORMAT = "minivitrl-checkpoint-1"
 _TEMP_FILES = {"config.json.tmp", "checkpoint.pt.tmp"}  # what a kill may leave beside the run
+_SWEEP_FILES = {"sweep.log", "error.txt"}  # what a sweep's worker writes there before `train` starts
 
 
 class TrainingDiverged(MinivitrlError):
@@ -139,7 +140,7 @@ def run_status(run_dir) -> str:
         return "new"
     if not os.access(path, os.W_OK | os.X_OK):
         raise RunFolderError(f"cannot write into the run folder {path}: it is not writable")
-    if not set(os.listdir(path)) - _TEMP_FILES:
+    if not set(os.listdir(path)) - _TEMP_FILES - _SWEEP_FILES:
         return "new"
     config = _json(path / "config.json")
     if not (isinstance(config, dict) and {"task", "method", "seed", "steps"} <= set(config)):
