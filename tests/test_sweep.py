@@ -96,7 +96,7 @@ def test_local_sweep_skips_resumes_records_failures_and_retries(tmp_path):
     write_run(cfgs[1], evals=[0], checkpoint=True)  # a corrupt checkpoint: this run fails
     runs = sweep.run_sweep(cfgs, workers=2, threads=1, progress=False)
     assert runs[s1.name]["state"] == "done" and runs[s2.name]["state"] == "failed"
-    assert "UnpicklingError" in runs[s2.name]["error"] or "pickle" in runs[s2.name]["error"].lower()
+    assert "RunFolderError" in runs[s2.name]["error"] and "checkpoint.pt is not a readable" in runs[s2.name]["error"]
     assert "Traceback" in (s2 / "error.txt").read_text()
     assert entries(out)[s2.name]["state"] == "failed"
     assert {p.name for p in s1.iterdir()} >= {"config.json", "metrics.csv", "machine.jsonl", "checkpoint.pt"}
