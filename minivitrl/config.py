@@ -27,9 +27,10 @@ BUDGETS: dict[str, dict] = {
     # a minute or two: CI and `make test`
     "smoke": dict(steps=200, init_steps=100, eval_every=100, eval_episodes=1,
                   batch_size=32, replay_capacity=10_000),
-    # about 10-15 minutes for RAD on a 2-core CPU: a real, short learning curve
+    # at most 15 minutes for RAD on a 2-core CPU: a real, short learning curve (batch 64: on
+    # a CPU without AVX-512 an update at 128 costs 2.2x one at 64)
     "lesson": dict(steps=3_000, init_steps=1_000, eval_every=500, eval_episodes=5,
-                   batch_size=128, replay_capacity=100_000),
+                   batch_size=64, replay_capacity=100_000),
     # RAD learns clearly in it on 2 CPU cores (cartpole-swingup, results/cpu-10k/README.md);
     # batch 64 because an update at 128 costs 2.2x one at 64 on a CPU without AVX-512
     "cpu-10k": dict(steps=10_000, init_steps=1_000, eval_every=1_000, eval_episodes=10,
