@@ -34,6 +34,15 @@ def machine_info() -> dict:
             "torch": torch.__version__, "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
+def conv2d_flops(x_shape, w_shape, stride: int = 1) -> int:
+    """FLOPs of one unpadded conv2d forward, by hand (lesson 09): each of the B x C_out x
+    H_out x W_out outputs is a sum of C_in x kh x kw products, a multiply and an add each,
+    with H_out = (H - kh) // stride + 1. What FlopCounterMode counts for the same call."""
+    b, c_in, h, w = x_shape
+    c_out, _, kh, kw = w_shape
+    return 2 * b * c_out * ((h - kh) // stride + 1) * ((w - kw) // stride + 1) * c_in * kh * kw
+
+
 def filled_buffer(frame_shape, action_dim: int, capacity: int, episode_len: int = 125) -> ReplayBuffer:
     """A buffer whose every slot is written, laid out as episodes of `episode_len` steps."""
     buf = ReplayBuffer(frame_shape, action_dim, capacity)
