@@ -76,8 +76,8 @@ def pick_device(device: str = "auto") -> torch.device:
 def bf16_supported(device: torch.device) -> bool:
     """Native bf16 matmuls: AMX or AVX-512-BF16 on a CPU, compute capability >= 8 on CUDA.
     Elsewhere bf16 is emulated and slower than fp32, so `auto` keeps fp32 there."""
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
+    if device.type == "cuda":  # not is_bf16_supported(): it also says yes where bf16 is emulated
+        return torch.cuda.is_available() and torch.cuda.get_device_capability(device)[0] >= 8
     cpu = torch.cpu
     return any(getattr(cpu, name, lambda: False)()
                for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported"))
