@@ -167,11 +167,13 @@ class ViTEncoder(Encoder):
         mask vector replaces a patch embedding before its positional embedding is added, so a
         masked token still says where it is (Data2Vec). Use one or the other.
         """
-        x = patchify(to_unit_float(obs), self.patch_size)
+        # Patches are cut, and picked, while still uint8: the same values as cutting the
+        # float image, with a quarter of the bytes moved by the patchify copy and the gather.
+        x = patchify(obs, self.patch_size)
         pos = self.pos_embed.expand(len(x), -1, -1)
         if ids_keep is not None:
             x, pos = (t.gather(1, ids_keep.unsqueeze(-1).expand(-1, -1, t.shape[-1])) for t in (x, pos))
-        x = self.patch_embed(x)
+        x = self.patch_embed(to_unit_float(x))
         if mask is not None:
             x = torch.where(mask.unsqueeze(-1), self.mask_token, x)
         x = x + pos
