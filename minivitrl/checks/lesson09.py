@@ -84,6 +84,8 @@ def check_conv2d_flops(chk) -> None:
         c_out, _, kh, kw = ws
         ho, wo = (h - kh) // s + 1, (w - kw) // s + 1
         named = {want // 2: "the multiply-adds: each counts 2 FLOPs (a multiply and an add)",
+                 want // b if b > 1 else -1: "one sample: multiply by the batch size B",
+                 want // (kh * kw) if kh * kw > 1 else -1: "no kernel taps: each output sums c_in x kh x kw products",
                  2 * b * c_out * h * w * c_in * kh * kw: "the input's height and width where the output's belong",
                  2 * b * c_out * ho * wo * kh * kw: "no input channels: every output sums over c_in x kh x kw",
                  2 * b * c_out * (h // s) * (w // s) * c_in * kh * kw:
@@ -126,7 +128,13 @@ def check_train_step_flops(chk) -> None:
             net(x)
         forward = fwd.get_total_flops()
         first = conv2d_flops((batch, 9, size, size), (8, 9, 3, 3), 2)
+        side = (size - 3) // 2 + 1
+        second = conv2d_flops((batch, 8, side, side), (8, 8, 3, 3), 1)
+        linear = 2 * batch * 8 * (side - 2) ** 2 * 4
         named = {forward: "the forward pass alone: the backward pass computes gradients too",
+                 want - 3 * linear: "it leaves out the Linear layer (2 x B x d_in x d_out forward)",
+                 first + 3 * (second + linear): "no backward at the first layer: its weights still need their "
+                                                "gradient (1 x its forward)",
                  3 * forward: "3 x forward: but the first layer's input needs no gradient, so its backward "
                               "computes the weight gradient only (1 x, not 2 x, its forward)",
                  2 * forward: "2 x forward: the backward of a layer is about 2 x its forward (input and "
