@@ -194,14 +194,14 @@ def run_bench(args) -> int:
           f"{buf.nbytes / 2**30:.2f} GiB (RAD's stacked obs+next_obs layout: "
           f"{args.buffer_size * 2 * 9 * 100 * 100 / 2**30:.1f} GiB)")
     rows = []
-    print(f"{'method':<17}{'batch':>6}{'prec':>6}{'ms/update':>11}{'IQR':>7}{'fp32 ms':>9}"
+    print(f"{'method':<17}{'batch':>6}{'prec':>6}{'ms/update':>11}{'IQR':>8}{'fp32 ms':>9}"
           f"{'speedup':>9}{'sample ms':>11}{'enc params':>12}{'GFLOP/upd':>11}{'GFLOP/s':>9}{'% peak':>8}")
     for method in args.methods:
         for bs in args.batch_sizes:
             r = bench_update(method, bs, args.repeats, str(device), buf, args.precision)
             r["pct_of_peak"] = round(100 * r["gflops_per_s"] / peaks[r["precision"]]["peak"], 1)
             rows.append(r)
-            print(f"{method:<17}{bs:>6}{r['precision']:>6}{r['update_ms']:>11.1f}{r['update_iqr_ms']:>7.1f}"
+            print(f"{method:<17}{bs:>6}{r['precision']:>6}{r['update_ms']:>11.1f}{r['update_iqr_ms']:>8.1f}"
                   f"{r['fp32_ms']:>9.1f}{r['speedup']:>8.2f}x{r['sample_ms']:>11.2f}{r['params']:>12,}"
                   f"{r['gflop_per_update']:>11.2f}{r['gflops_per_s']:>9.1f}{r['pct_of_peak']:>7.1f}%",
                   flush=True)
