@@ -118,7 +118,7 @@ def peak_gflops(device: torch.device, dtype: torch.dtype = torch.float32) -> dic
     with torch.no_grad():
         probes = {"matmul": _best_gflops(lambda: a @ b, 2 * n ** 3, device),
                   "conv": _best_gflops(lambda: torch.nn.functional.conv2d(x, w, stride=2),
-                                       count_flops(torch.nn.functional.conv2d, x, w, None, 2), device)}
+                                       conv2d_flops(x.shape, w.shape, 2), device)}
     return {**{k: round(v, 1) for k, v in probes.items()}, "peak": round(max(probes.values()), 1)}
 
 
