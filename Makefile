@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 # `pip install torch==2.13.0` takes the CPU wheel; a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
-BUDGET ?= $(or $(MINIVITRL_BUDGET),cpu-10k)
+BUDGET ?= $(or $(MINIVITRL_BUDGET),lesson)
 
 .PHONY: setup demo test exercises lab bench clean
 
@@ -17,8 +17,8 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -e ".[dev]"
 	touch $@
 
-# The main job: RAD on cartpole-swingup at `cpu-10k`, the budget where it clearly beats random
-# actions (results/cpu-10k) -> runs/demo/{metrics.csv,curve.png}; `make demo BUDGET=lesson`: 15-30 min
+# The main job: RAD on cartpole-swingup at the `lesson` budget (about 15 min on 2 cores) ->
+# runs/demo/{metrics.csv,curve.png}; `make demo BUDGET=cpu-10k` is the longer run of results/cpu-10k
 demo: setup
 	if [ -f runs/demo/checkpoint.pt ]; then $(PY) -m minivitrl train --resume --out runs/demo; \
 	else $(PY) -m minivitrl train --task cartpole-swingup --method rad --seed 1 --budget $(BUDGET) --out runs/demo; fi

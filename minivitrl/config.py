@@ -31,8 +31,9 @@ BUDGETS: dict[str, dict] = {
     # a CPU without AVX-512 an update at 128 costs 2.2x one at 64)
     "lesson": dict(steps=3_000, init_steps=1_000, eval_every=500, eval_episodes=5,
                    batch_size=64, replay_capacity=100_000),
-    # RAD learns clearly in it on 2 CPU cores (cartpole-swingup, results/cpu-10k/README.md);
-    # batch 64 because an update at 128 costs 2.2x one at 64 on a CPU without AVX-512
+    # the longest CPU budget measured: RAD on cartpole-swingup climbs from ~20 to ~150-190 in
+    # it, not yet clear of random actions (results/cpu-10k/README.md); batch 64 because an
+    # update at 128 costs 2.2x one at 64 on a CPU without AVX-512
     "cpu-10k": dict(steps=10_000, init_steps=1_000, eval_every=1_000, eval_episodes=10,
                     batch_size=64, replay_capacity=100_000),
     # 100 000 env frames per task, evaluated every 10 000 frames
