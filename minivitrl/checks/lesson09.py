@@ -5,9 +5,8 @@ import copy
 
 import torch
 from torch import nn
-from torch.utils.flop_counter import FlopCounterMode
 
-from ..bench import conv2d_flops
+from ..bench import conv2d_flops, count_flops
 from ._harness import check, generator
 from .lesson04 import _ema_pairs
 
@@ -55,7 +54,7 @@ def check_soft_update_foreach(chk) -> None:
                          "online, tau) moves each target tensor a fraction tau of the way to its online twin")
 
 
-def _conv_cases(g):
+def _conv_cases():
     """(case, x shape, w shape, stride): the CNN's layers at lesson sizes, and odd ones."""
     return [("the CNN's first layer: batch 64, 9x84x84 -> 32 channels, 3x3, stride 2", (64, 9, 84, 84), (32, 9, 3, 3), 2),
             ("the CNN's later layers: batch 64, 32x41x41 -> 32, 3x3, stride 1", (64, 32, 41, 41), (32, 32, 3, 3), 1),
@@ -63,20 +62,14 @@ def _conv_cases(g):
             ("batch 2, 4x10x7 -> 6 channels, 5x3 kernel, stride 3 (not square, not divisible)", (2, 4, 10, 7), (6, 4, 5, 3), 3)]
 
 
-def _counted(x_shape, w_shape, stride) -> int:
-    x, w = torch.zeros(x_shape), torch.zeros(w_shape)
-    with FlopCounterMode(display=False) as counter:
-        torch.nn.functional.conv2d(x, w, stride=stride)
-    return counter.get_total_flops()
-
-
 @check("the FLOPs of one convolution's forward pass")
 def check_conv2d_flops(chk) -> None:
     """fn(x_shape, w_shape, stride) -> int, compared with `bench.conv2d_flops` and with what
     `FlopCounterMode` counts for `conv2d` on tensors of those shapes (no padding)."""
-    for case, xs, ws, s in _conv_cases(generator()):
+    for case, xs, ws, s in _conv_cases():
         want = conv2d_flops(xs, ws, s)
-        assert want == _counted(xs, ws, s)  # the library's formula is the counter's
+        # the library's formula is what the counter counts
+        assert want == count_flops(torch.nn.functional.conv2d, torch.zeros(xs), torch.zeros(ws), None, s)
         ran, got = chk.call(case, xs, ws, s)
         if not ran:
             continue
@@ -113,20 +106,17 @@ class SmallCNN(nn.Module):
 @check("the FLOPs of one training step of a small CNN")
 def check_train_step_flops(chk) -> None:
     """fn(batch, size) -> int: forward and backward of `SmallCNN(size)` on a (batch, 9, size,
-    size) input that needs no gradient, compared with FlopCounterMode on the real step."""
+    size) input that needs no gradient, compared with what `bench.count_flops` (FlopCounterMode)
+    counts for the real step."""
     for batch, size in ((1, 20), (16, 20), (32, 36), (5, 27)):
         net = SmallCNN(size)
         x = torch.randn(batch, 9, size, size, generator=generator())
-        with FlopCounterMode(display=False) as counter:
-            net(x).square().sum().backward()
-        want = counter.get_total_flops()
+        want = count_flops(lambda: net(x).square().sum().backward())
         case = f"batch {batch}, {size}x{size} input"
         ran, got = chk.call(case, batch, size)
         if not ran:
             continue
-        with FlopCounterMode(display=False) as fwd:
-            net(x)
-        forward = fwd.get_total_flops()
+        forward = count_flops(net, x)
         first = conv2d_flops((batch, 9, size, size), (8, 9, 3, 3), 2)
         side = (size - 3) // 2 + 1
         second = conv2d_flops((batch, 8, side, side), (8, 8, 3, 3), 1)
