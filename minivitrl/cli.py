@@ -10,34 +10,23 @@ import argparse
 import dataclasses
 import sys
 
-from .config import BUDGET_FIELDS, BUDGETS, RESUMABLE_FIELDS, Config, make_config
-from .errors import MinivitrlError
-
-_TYPES = {"int": int, "float": float, "str": str}
-
+from .config import BUDGETS, RESUMABLE_FIELDS, Config, add_config_flags, make_config
+from .envs import ACTION_REPEAT, valid_tasks
+from .errors import ConfigError, MinivitrlError
+from .experiment.pretrain import add_pretrain_parser
+from .experiment.report import add_report_parser
+from .experiment.runfolder import RunFolder
+from .experiment.runs import plot_runs
+from .experiment.sweep import add_sweep_parser
+from .experiment.train import train
+from .experiment.video import watch
+from .learner.bench import add_bench_parser
 
 class _Parser(argparse.ArgumentParser):
     """argparse with a usage error as one line instead of the whole usage text first."""
 
     def error(self, message: str):
         self.exit(2, f"minivitrl: error: {message} (see {self.prog} --help)\n")
-
-
-def add_config_flags(parser: argparse.ArgumentParser, exclude=()) -> None:
-    """One flag per Config field (`--batch-size` for batch_size) but `exclude`; each defaults
-    to None, so a command can tell the flags that were given from those that were not."""
-    for f in dataclasses.fields(Config):
-        if f.name in exclude:
-            continue
-        default = "from --budget" if f.name in BUDGET_FIELDS else repr(f.default)
-        if f.name == "budget":
-            default = "$MINIVITRL_BUDGET or lesson"
-        if f.type == "bool":  # --video / --no-video
-            parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, default=None,
-                                action=argparse.BooleanOptionalAction, help=f"default: {default}")
-            continue
-        parser.add_argument("--" + f.name.replace("_", "-"), dest=f.name, type=_TYPES[f.type],
-                            default=None, help=f"default: {default}")
 
 
 def _train_parser(sub) -> None:
@@ -51,31 +40,18 @@ def _train_parser(sub) -> None:
     add_config_flags(p)
 
 
-def config_overrides(args, exclude=()) -> dict:
-    """The Config fields of parsed `args` (None = not given), but `exclude`."""
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name not in exclude}
-
-
-def _fail(message: str) -> int:
-    print(f"minivitrl: error: {message}", file=sys.stderr)
-    return 2
-
-
 def _train(args) -> int:
-    from .runfolder import RunFolder
-    from .train import train
-
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
              if getattr(args, f.name) is not None}
     if args.resume:
         if not args.out:
-            return _fail("--resume needs --out RUN_DIR, the run to continue")
+            raise ConfigError("--resume needs --out RUN_DIR, the run to continue")
         if "budget" in given:
-            return _fail("--resume keeps the run's own budget; change its length with --steps")
+            raise ConfigError("--resume keeps the run's own budget; change its length with --steps")
         folder = RunFolder(args.out)
         if not folder.config_path.is_file():
-            return _fail(f"nothing to resume: {folder.config_path} does not exist")
-        cfg = dataclasses.replace(folder.config(), **given)
+            raise ConfigError(f"nothing to resume: {folder.config_path} does not exist")
+        cfg = folder.config().replace(**given)
     else:
         cfg = make_config(given.pop("budget", None), **given)
     try:
@@ -89,8 +65,6 @@ def _train(args) -> int:
 
 
 def _plot(args) -> int:
-    from .runs import plot_runs
-
     out = args.out or f"{args.runs[0].rstrip('/')}/curve.png"
     plot_runs(args.runs, out=out, x=args.x, reference=args.reference)
     print(f"learning curves written to {out}")
@@ -98,8 +72,6 @@ def _plot(args) -> int:
 
 
 def _watch(args) -> int:
-    from .video import watch
-
     out, returns, step = watch(args.run, args.episodes, args.out)
     for i, ret in enumerate(returns, 1):
         print(f"episode {i}: return {ret:.1f}")
@@ -109,8 +81,6 @@ def _watch(args) -> int:
 
 
 def _tasks(args) -> int:
-    from .envs import ACTION_REPEAT, valid_tasks
-
     for task in valid_tasks():
         mark = f"  (paper task, action repeat {ACTION_REPEAT[task]})" if task in ACTION_REPEAT else ""
         print(task + mark)
@@ -127,8 +97,6 @@ def main(argv=None) -> int:
     p.add_argument("run", metavar="RUN_DIR", help="a run folder written by train")
     p.add_argument("--episodes", type=int, default=1, help="deterministic episodes to play (default: 1)")
     p.add_argument("--out", help="GIF path (default: RUN_DIR/watch.gif)")
-    from .report import add_report_parser
-    from .sweep import add_sweep_parser
     add_sweep_parser(sub)
     add_report_parser(sub)
     p = sub.add_parser("plot", help="learning curves of one or more run folders -> PNG")
@@ -137,9 +105,7 @@ def main(argv=None) -> int:
     p.add_argument("--x", choices=["step", "frame"], default="step", help="x axis unit")
     p.add_argument("--reference", nargs="*", default=[], metavar="RUN",
                    help="run folders drawn as thin dashed lines underneath (e.g. results/cpu-10k/*-rad-s*)")
-    from .bench import add_bench_parser
     add_bench_parser(sub)
-    from .pretrain import add_pretrain_parser
     add_pretrain_parser(sub)
     sub.add_parser("tasks", help="list the dm_control tasks make_env accepts")
     args = parser.parse_args(argv)
@@ -149,4 +115,5 @@ def main(argv=None) -> int:
     try:
         return {"train": _train, "watch": _watch, "plot": _plot, "tasks": _tasks}.get(args.command, lambda a: a.func(a))(args)
     except MinivitrlError as exc:
-        return _fail(str(exc))
+        print(f"minivitrl: error: {exc}", file=sys.stderr)
+        return 2

@@ -1,24 +1,29 @@
 """Every hyperparameter of a run in one typed dataclass, plus named budgets (lesson 05).
 
-Defaults are the paper's Table II (see docs/paper-notes.md; "NOTES n" below is its decision n)
-and the `lesson` budget's lengths, so `Config()` is a valid run. Budgets only change how long
-a run is and how big its batches are; a field given explicitly always wins.
-Unit: `steps`, `init_steps` and `eval_every` count *agent steps* (policy decisions);
-one agent step = `action_repeat` env frames.
+Defaults are the paper's Table II (see docs/paper-notes.md; "NOTES n" below is its decision n).
+A budget only says how long a run is and how big its batches are: `Config(budget="paper")`
+has the paper's lengths, `Config()` the `lesson` budget's, and a length given explicitly
+always wins. Unit: `steps`, `init_steps` and `eval_every` count *agent steps* (policy
+decisions); one agent step = `action_repeat` env frames.
 
-`Config.validate()` is the one gate: the CLI, `make_config`, `train` (new and resumed) and
-`make_agent` call it, so a bad value fails at once, in one line naming it and what is valid,
-before anything is built or written.
+A Config is checked once, when it is made, and cannot be changed afterwards (`replace`
+makes a new, checked one): a bad value fails at once, in one line naming it and what is
+valid, before anything is built or written. `add_config_flags` turns every field into a
+CLI flag (`--batch-size`), so a flag reaches the trainer as the same checked Config.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import math
+import numbers
 import os
 from dataclasses import dataclass
 
 from .envs import ACTION_REPEAT, check_task
 from .errors import ConfigError, ConfigTypeError
+from .methods import METHODS
+from .replay import check_memory, slot_bytes
 from .utils import PRECISIONS, pick_device
 
 # Each budget says its unit: agent steps, except `frames` (env frames, divided by the
@@ -47,7 +52,6 @@ BUDGET_FIELDS = ("steps", "init_steps", "eval_every", "eval_episodes", "batch_si
 # What `train --resume` may change mid-run (train.py records each change in machine.jsonl).
 RESUMABLE_FIELDS = ("lr", "alpha_lr", "steps", "eval_every", "eval_episodes", "device", "precision", "video")
 ENCODER_MODES = ("train", "frozen")
-_LESSON = BUDGETS["lesson"]
 MAX_SEED = 2**31 - 1  # NumPy and dm_control take 32-bit seeds; the eval env uses seed + 100 000
 # A run no machine finishes is refused: a year of agent steps at 1 000 per second, faster than
 # SAC from states updates on any GPU we measured (pixels: ~30 per second on a 2-core CPU).
@@ -55,13 +59,13 @@ FASTEST_STEPS_PER_S = 1_000
 MAX_STEPS = 365 * 24 * 3600 * FASTEST_STEPS_PER_S
 
 
-@dataclass
+@dataclass(frozen=True)
 class Config:
     # what to run
     task: str = "cartpole-swingup"
     method: str = "rad"
     seed: int = 1
-    budget: str = "lesson"           # a label once built: make_config applies a budget's lengths
+    budget: str = "lesson"           # sets the lengths below that are not given (BUDGETS)
     out: str = ""                    # run folder; empty = runs/{task}-{method}-s{seed}
     device: str = "auto"             # auto | cpu | cuda | cuda:N
     precision: str = "auto"          # auto | fp32 | bf16 (auto: bf16 where it is native and pays)
@@ -71,13 +75,13 @@ class Config:
     image_size: int = 100
     crop_size: int = 84
     frame_stack: int = 3
-    # length of the run (the `lesson` budget's; make_config sets another budget's)
-    steps: int = _LESSON["steps"]
-    init_steps: int = _LESSON["init_steps"]  # uniform random actions, no updates, before learning
-    eval_every: int = _LESSON["eval_every"]
-    eval_episodes: int = _LESSON["eval_episodes"]
-    batch_size: int = _LESSON["batch_size"]
-    replay_capacity: int = _LESSON["replay_capacity"]
+    # length of the run: None = the budget's
+    steps: int = None
+    init_steps: int = None           # uniform random actions, no updates, before learning
+    eval_every: int = None
+    eval_episodes: int = None
+    batch_size: int = None
+    replay_capacity: int = None
     # SAC (Table II and the SAC-AE conventions in NOTES)
     hidden_dim: int = 1024
     feature_dim: int = 128
@@ -116,6 +120,11 @@ class Config:
         """The one place `action_repeat = 0` becomes the paper's per-task value (2 elsewhere)."""
         return self.action_repeat or ACTION_REPEAT.get(self.task, 2)
 
+    def env_kwargs(self) -> dict:
+        """`make_env`'s arguments for this run (its seed aside)."""
+        return dict(action_repeat=self.resolved_action_repeat(), pixels=METHODS[self.method].pixels,
+                    image_size=self.image_size, frame_stack=self.frame_stack)
+
     @property
     def run_name(self) -> str:
         """The run folder's default name, `{task}-{method}-s{seed}` (under runs/)."""
@@ -124,20 +133,20 @@ class Config:
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
 
-    def validate(self) -> "Config":
-        """Check every field; raise ConfigError (or NotEnoughMemory) naming the first bad
-        value and what is valid. Returns self, so `Config(...).validate()` chains."""
-        from .methods import METHODS  # methods imports this module
+    def replace(self, **changes) -> "Config":
+        """A new Config with `changes`, checked like any other."""
+        return dataclasses.replace(self, **changes)
 
+    def __post_init__(self) -> None:
+        """Fill the lengths from the budget, then check every field: ConfigError (or
+        NotEnoughMemory) naming the first bad value and what is valid."""
+        self._check_type("budget", "str")
+        if self.budget not in BUDGETS:
+            raise ConfigError(f"unknown budget {self.budget!r}; valid: {', '.join(BUDGETS)}")
+        self._apply_budget()
         for f in dataclasses.fields(self):
-            value, kind = getattr(self, f.name), f.type
-            ok = (isinstance(value, int) and not isinstance(value, bool) if kind == "int" else
-                  isinstance(value, (int, float)) and not isinstance(value, bool) if kind == "float" else
-                  isinstance(value, bool) if kind == "bool" else isinstance(value, str))
-            if not ok:
-                raise ConfigTypeError(f"{f.name} must be {_KIND[kind]}, got {value!r}")
-        for name, allowed in (("method", METHODS), ("budget", BUDGETS), ("precision", PRECISIONS),
-                              ("d2v_target", ("mean", "sum")),
+            self._check_type(f.name, f.type)
+        for name, allowed in (("method", METHODS), ("precision", PRECISIONS), ("d2v_target", ("mean", "sum")),
                               ("encoder_mode", ENCODER_MODES)):
             if getattr(self, name) not in allowed:
                 raise ConfigError(f"unknown {name} {getattr(self, name)!r}; valid: {', '.join(allowed)}")
@@ -149,8 +158,33 @@ class Config:
         if self.steps > MAX_STEPS:
             raise ConfigError(f"steps {self.steps:,} would take {self.steps / MAX_STEPS:,.3g} years even at "
                               f"{FASTEST_STEPS_PER_S:,} agent steps per second; valid: at most {MAX_STEPS:,}")
-        self._check_together(METHODS[self.method][1])
+        self._check_together(METHODS[self.method].pixels)
+
+    def validate(self) -> "Config":
+        """The checks ran when this Config was made (it cannot change since); returns self."""
         return self
+
+    def _check_type(self, name: str, kind: str) -> None:
+        value = getattr(self, name)
+        ok = (isinstance(value, int) and not isinstance(value, bool) if kind == "int" else
+              isinstance(value, (int, float)) and not isinstance(value, bool) if kind == "float" else
+              isinstance(value, bool) if kind == "bool" else isinstance(value, str))
+        if not ok:
+            raise ConfigTypeError(f"{name} must be {_KIND[kind]}, got {value!r}")
+
+    def _apply_budget(self) -> None:
+        """The budget's value for every length left None; `frames` budgets count env frames,
+        so they are divided by the task's action repeat (the PlaNet/CURL "100K")."""
+        preset = dict(BUDGETS[self.budget])
+        if "frames" in preset:
+            self._check_type("action_repeat", "int")
+            self._check_type("task", "str")
+            repeat = max(self.resolved_action_repeat(), 1)
+            preset["steps"] = preset.pop("frames") // repeat
+            preset["eval_every"] = preset.pop("eval_every_frames") // repeat
+        for name in BUDGET_FIELDS:
+            if getattr(self, name) is None:
+                object.__setattr__(self, name, preset[name])
 
     def _check_together(self, pixels: bool) -> None:
         """Rules between fields, then the memory the run will need."""
@@ -201,8 +235,6 @@ class Config:
         sampled batch (its uint8 stacks and float crops; the networks' activations come on
         top), against what this process may use (replay.available_memory: the cgroup limit
         where there is one)."""
-        from .replay import check_memory, slot_bytes
-
         frame = (3, self.image_size, self.image_size)
         slot = slot_bytes(frame, action_dim=6)  # 6: the largest action of the paper's tasks
         per_sample = (self.frame_stack + 1) * slot + 2 * 3 * self.frame_stack * self.crop_size ** 2 * 5
@@ -275,26 +307,40 @@ def default_budget() -> str:
 
 
 def make_config(budget: str | None = None, **overrides) -> Config:
-    """A validated Config for `budget` (default: $MINIVITRL_BUDGET or lesson); overrides win
-    (None means "not given"). Raises ConfigError naming the bad budget, field or value."""
-    budget = budget or default_budget()
-    if budget not in BUDGETS:
-        raise ConfigError(f"unknown budget {budget!r}; valid: {', '.join(BUDGETS)}")
-    names = [f.name for f in dataclasses.fields(Config)]
-    unknown = sorted(set(overrides) - set(names))
-    if unknown:
-        raise ConfigError(f"unknown config field(s) {', '.join(unknown)}; valid: {', '.join(names)}")
+    """The Config of `budget` (default: $MINIVITRL_BUDGET or lesson) with `overrides` (None
+    means "not given") and its run folder under runs/ unless `out` is given."""
     given = {k: v for k, v in overrides.items() if v is not None}
-    cfg = Config(budget=budget, **given)
-    preset = dict(BUDGETS[budget])
-    repeat = cfg.resolved_action_repeat()
-    if "frames" in preset:  # validate() reports a bad action_repeat; keep the division safe
-        repeat = repeat if isinstance(repeat, int) and repeat >= 1 else 1
-        preset["steps"] = preset.pop("frames") // repeat
-        preset["eval_every"] = preset.pop("eval_every_frames") // repeat
-    for name in BUDGET_FIELDS:
-        if name not in given:
-            setattr(cfg, name, preset[name])
-    if not cfg.out and isinstance(cfg.task, str) and isinstance(cfg.method, str):
-        cfg.out = os.path.join("runs", cfg.run_name)
-    return cfg.validate()
+    if not given.get("out"):
+        named = {f.name: given.get(f.name, f.default) for f in dataclasses.fields(Config)
+                 if f.name in ("task", "method", "seed")}
+        given["out"] = os.path.join("runs", f"{named['task']}-{named['method']}-s{named['seed']}")
+    return Config(budget=budget or default_budget(), **given)
+
+
+def check_action_dim(action_dim) -> None:
+    if isinstance(action_dim, bool) or not isinstance(action_dim, numbers.Integral) or action_dim < 1:
+        raise ConfigError(f"action_dim must be a positive integer (the env's action_dim), got {action_dim!r}")
+
+
+_TYPES = {"int": int, "float": float, "str": str}
+
+
+def add_config_flags(parser: argparse.ArgumentParser, exclude=()) -> None:
+    """One flag per Config field (`--batch-size` for batch_size) but `exclude`; each defaults
+    to None, so a command can tell the flags that were given from those that were not."""
+    for f in dataclasses.fields(Config):
+        if f.name in exclude:
+            continue
+        flag, default = "--" + f.name.replace("_", "-"), "from --budget" if f.name in BUDGET_FIELDS else repr(f.default)
+        if f.name == "budget":
+            default = "$MINIVITRL_BUDGET or lesson"
+        if f.type == "bool":  # --video / --no-video
+            parser.add_argument(flag, dest=f.name, default=None, action=argparse.BooleanOptionalAction,
+                                help=f"default: {default}")
+        else:
+            parser.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=None, help=f"default: {default}")
+
+
+def config_overrides(args, exclude=()) -> dict:
+    """The Config fields of parsed `args` (None = not given), but `exclude`."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name not in exclude}

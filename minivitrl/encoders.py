@@ -12,7 +12,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .errors import ConfigError
 from .utils import orthogonal_init
+
+PROJECTION = ("fc.", "ln.")  # the projection head's keys: not part of a pre-trained trunk
 
 
 def to_unit_float(obs: torch.Tensor) -> torch.Tensor:
@@ -104,3 +107,38 @@ class IdentityEncoder(Encoder):
 
     def new_projection(self) -> nn.Module:
         return nn.Identity()
+
+
+def trunk_state_dict(encoder: nn.Module) -> dict:
+    """The encoder's weights but its projection head (`fc`, `ln`): what pre-training learns (lesson 10)."""
+    return {k: v.detach().clone() for k, v in encoder.state_dict().items() if not k.startswith(PROJECTION)}
+
+
+def load_encoder_weights(encoder: nn.Module, trunk: dict) -> nn.Module:
+    """Copy pre-trained trunk weights into `encoder`, leaving its projection head as it is (lesson 10).
+
+    The keys must be exactly the encoder's trunk keys: a missing key would leave a random
+    layer under pre-trained ones, an extra one (a projection, another model's) would be
+    dropped unseen, so either is a ConfigError naming the keys; so is a shape that differs.
+    Returns the encoder."""
+    want = {k: v for k, v in encoder.state_dict().items() if not k.startswith(PROJECTION)}
+    missing, unexpected = sorted(set(want) - set(trunk)), sorted(set(trunk) - set(want))
+    if missing or unexpected:
+        raise ConfigError(f"the pre-trained weights do not fit the encoder's trunk: missing "
+                          f"{', '.join(missing) or 'none'}; unexpected {', '.join(unexpected) or 'none'}")
+    for k, v in want.items():
+        if tuple(trunk[k].shape) != tuple(v.shape):
+            raise ConfigError(f"the pre-trained {k} has shape {tuple(trunk[k].shape)}, the encoder's "
+                              f"{tuple(v.shape)}: pre-train with the run's ViT fields")
+    with torch.no_grad():
+        for k, v in want.items():
+            v.copy_(trunk[k])
+    return encoder
+
+
+def freeze_trunk(encoder: nn.Module) -> nn.Module:
+    """`encoder_mode = frozen` (lesson 10): the trunk never moves in RL, its projection still learns."""
+    for name, p in encoder.named_parameters():
+        if not name.startswith(PROJECTION):
+            p.requires_grad_(False)
+    return encoder

@@ -27,6 +27,7 @@ ACTION_REPEAT = {
     "cup-catch": 4,
 }
 PAPER_TASKS = tuple(ACTION_REPEAT)
+RANDOM_EPISODES = 20  # the random-action level everywhere (lessons 05, 08, report): 20 episodes, seed 0
 _DOMAIN_ALIAS = {"cup": "ball_in_cup"}  # the paper's "cup-catch" is ball_in_cup/catch
 
 
@@ -224,7 +225,7 @@ def make_env(task: str, seed: int = 0, **kwargs) -> DMCEnv:
     return DMCEnv(task, seed, **kwargs)
 
 
-def random_returns(task: str, episodes: int = 20, seed: int = 0,
+def random_returns(task: str, episodes: int = RANDOM_EPISODES, seed: int = 0,
                    action_repeat: int | None = None) -> list[float]:
     """Episode returns of uniformly random actions in [-1, 1]^A, each held for the task's
     action repeat as in the trainer's first `init_steps`: the floor every learning curve is

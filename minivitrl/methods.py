@@ -8,83 +8,39 @@ auxiliary loss change (paper Fig. 1), so a method is just a recipe for those two
   vit-data2vec     ViT + Data2Vec, momentum-encoder teacher (lesson 07)
   vit-contrastive  ViT + CURL-style momentum contrastive loss (lesson 07)
   sac-state        SAC on the proprioceptive state vector, no pixels
+This module is data only and imports nothing of the library, so that Config can check a
+method's name and the agent builder (`sac.make_agent`) can read its recipe without a cycle.
 """
 from __future__ import annotations
 
-import dataclasses
-import numbers
+from typing import NamedTuple
 
-from .auxiliary import MAE, Contrastive, Data2Vec
-from .config import Config
-from .encoders import CNNEncoder, IdentityEncoder
 from .errors import ConfigError
-from .sac import SACAgent
-from .vit import ViTEncoder
 
 
-def _rad(cfg: Config, obs_shape):
-    return CNNEncoder(obs_shape[0], cfg.crop_size, cfg.feature_dim), None
+class Method(NamedTuple):
+    encoder: str        # cnn | vit | state
+    aux: str | None     # mae | data2vec | contrastive | None
+    pixels: bool        # observations are rendered frames (False: the state vector)
 
 
-def _vit(cfg: Config, obs_shape):
-    return ViTEncoder(obs_shape[0], cfg.crop_size, cfg.patch_size, cfg.vit_dim, cfg.vit_depth,
-                      cfg.vit_heads, cfg.vit_mlp_dim, cfg.feature_dim), None
-
-
-def _vit_mae(cfg: Config, obs_shape):
-    encoder, _ = _vit(cfg, obs_shape)
-    return encoder, MAE(encoder.num_patches, cfg.patch_size, obs_shape[0], cfg.vit_dim,
-                        cfg.mae_mask_ratio, cfg.mae_decoder_dim, cfg.mae_decoder_depth,
-                        cfg.mae_decoder_heads)
-
-
-def _vit_data2vec(cfg: Config, obs_shape):
-    encoder, _ = _vit(cfg, obs_shape)
-    return encoder, Data2Vec(cfg.vit_dim, cfg.d2v_mask_ratio, cfg.d2v_top_k, cfg.d2v_beta,
-                             cfg.d2v_target)
-
-
-def _vit_contrastive(cfg: Config, obs_shape):
-    encoder, _ = _vit(cfg, obs_shape)
-    return encoder, Contrastive(cfg.vit_dim, encoder.num_patches, cfg.feature_dim,
-                                  cfg.contrastive_batch, cfg.crop_size)
-
-
-def _sac_state(cfg: Config, obs_shape):
-    return IdentityEncoder(obs_shape[0]), None
-
-
-# name -> (builds encoder and aux, uses pixels)
-METHODS = {
-    "rad": (_rad, True),
-    "vit": (_vit, True),
-    "vit-mae": (_vit_mae, True),
-    "vit-data2vec": (_vit_data2vec, True),
-    "vit-contrastive": (_vit_contrastive, True),
-    "sac-state": (_sac_state, False),
+METHODS: dict[str, Method] = {
+    "rad": Method("cnn", None, True),
+    "vit": Method("vit", None, True),
+    "vit-mae": Method("vit", "mae", True),
+    "vit-data2vec": Method("vit", "data2vec", True),
+    "vit-contrastive": Method("vit", "contrastive", True),
+    "sac-state": Method("state", None, False),
 }
+PAPER_METHODS = ("rad", "vit", "vit-mae", "vit-data2vec", "vit-contrastive")  # Table I's columns
 
 
-def check_method(method: str) -> None:
+def check_method(method: str) -> Method:
+    """The recipe of `method`; ConfigError naming the valid ones for any other name."""
     if method not in METHODS:
         raise ConfigError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
+    return METHODS[method]
 
 
 def uses_pixels(method: str) -> bool:
-    check_method(method)
-    return METHODS[method][1]
-
-
-def make_agent(method: str, obs_shape, action_dim: int, cfg: Config | None = None) -> SACAgent:
-    """The SAC agent of `method` for observations of `obs_shape` (e.g. (9, 100, 100)).
-    Raises ConfigError for a bad `cfg` (Config.validate, checked as a config of `method`)."""
-    cfg = cfg or Config(method=method)
-    (cfg if cfg.method == method else dataclasses.replace(cfg, method=method)).validate()
-    if isinstance(action_dim, bool) or not isinstance(action_dim, numbers.Integral) or action_dim < 1:
-        raise ConfigError(f"action_dim must be a positive integer (the env's action_dim), got {action_dim!r}")
-    build, pixels = METHODS[method]
-    encoder, aux = build(cfg, obs_shape)
-    if cfg.init_encoder or cfg.encoder_mode != "train":  # lesson 10
-        from .pretrain import init_encoder
-        init_encoder(encoder, cfg)
-    return SACAgent(encoder, action_dim, cfg, pixels=pixels, aux=aux)
+    return check_method(method).pixels

@@ -11,8 +11,8 @@ g(s) = P_pi(t(s)), on the trunk *detached*:
   alpha    loss = -alpha * (log pi + target_entropy), target_entropy = -|A|
   targets  every 2 steps: Q' <- EMA(Q, 0.01), f' <- EMA(f, 0.05)
   auxiliary (if any): its own loss and optimiser on encoder + head (lesson 07).
-The encoder is whatever `make_agent` plugs in; this file only calls its `forward_trunk`,
-`project` and `new_projection`.
+The encoder is whatever `make_agent` (at the end) plugs in for a method of the registry;
+the update only calls its `forward_trunk`, `project` and `new_projection`.
 """
 from __future__ import annotations
 
@@ -24,8 +24,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from .augment import center_crop, random_crop
-from .config import Config
+from .auxiliary import MAE, Contrastive, Data2Vec
+from .config import Config, check_action_dim
+from .encoders import CNNEncoder, IdentityEncoder, freeze_trunk, load_encoder_weights
+from .methods import check_method
 from .utils import mlp, orthogonal_init, pick_device, resolve_precision, soft_update
+from .vit import ViTEncoder
 
 
 def tanh_gaussian(mu: torch.Tensor, log_std: torch.Tensor, noise: torch.Tensor):
@@ -266,3 +270,37 @@ class SACAgent(nn.Module):
             metrics.update(self.update_aux(obs, batch.obs))
         metrics["temperature"] = self.alpha.item()
         return metrics
+
+
+def make_encoder(method: str, cfg: Config, obs_shape) -> tuple[nn.Module, nn.Module | None]:
+    """The encoder and auxiliary head of `method`'s recipe (methods.METHODS), sized by `cfg`."""
+    recipe = check_method(method)
+    if recipe.encoder == "cnn":
+        return CNNEncoder(obs_shape[0], cfg.crop_size, cfg.feature_dim), None
+    if recipe.encoder == "state":
+        return IdentityEncoder(obs_shape[0]), None
+    vit = ViTEncoder(obs_shape[0], cfg.crop_size, cfg.patch_size, cfg.vit_dim, cfg.vit_depth,
+                     cfg.vit_heads, cfg.vit_mlp_dim, cfg.feature_dim)
+    aux = {None: None,
+           "mae": lambda: MAE(vit.num_patches, cfg.patch_size, obs_shape[0], cfg.vit_dim, cfg.mae_mask_ratio,
+                              cfg.mae_decoder_dim, cfg.mae_decoder_depth, cfg.mae_decoder_heads),
+           "data2vec": lambda: Data2Vec(cfg.vit_dim, cfg.d2v_mask_ratio, cfg.d2v_top_k, cfg.d2v_beta, cfg.d2v_target),
+           "contrastive": lambda: Contrastive(cfg.vit_dim, vit.num_patches, cfg.feature_dim,
+                                              cfg.contrastive_batch, cfg.crop_size)}[recipe.aux]
+    return vit, aux and aux()
+
+
+def make_agent(method: str, obs_shape, action_dim: int, cfg: Config | None = None,
+               trunk: dict | None = None) -> SACAgent:
+    """The SAC agent of `method` for observations of `obs_shape` (e.g. (9, 100, 100)), with
+    `cfg`'s hyperparameters (a Config of another method is taken as one of `method`).
+    `trunk`: pre-trained encoder weights to start from (lesson 10), frozen if
+    `cfg.encoder_mode` is frozen. Raises ConfigError for a bad method or action_dim."""
+    cfg = cfg.replace(method=method) if cfg is not None else Config(method=method)
+    check_action_dim(action_dim)
+    encoder, aux = make_encoder(method, cfg, obs_shape)
+    if trunk is not None:
+        load_encoder_weights(encoder, trunk)
+    if cfg.encoder_mode == "frozen":
+        freeze_trunk(encoder)
+    return SACAgent(encoder, action_dim, cfg, pixels=check_method(method).pixels, aux=aux)

@@ -1,6 +1,8 @@
 """Small helpers shared by the agent and the trainer (lessons 04-05)."""
 from __future__ import annotations
 
+import os
+import platform
 import random
 import re
 
@@ -126,3 +128,16 @@ def set_rng_states(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def machine_info() -> dict:
+    """What a timing or a run was measured on: CPU model, cores, threads, bf16, torch, GPU."""
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cpu": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "bf16_native": bf16_supported(torch.device("cpu")),
+            "torch": torch.__version__, "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}

@@ -7,7 +7,7 @@ import torch.nn.functional as F
 
 from minivitrl import load_run, make_agent, make_config, random_crop, random_masking, train
 from minivitrl.auxiliary import MAE, Contrastive, Data2Vec, data2vec_target, info_nce, mae_loss
-from minivitrl.bench import filled_buffer
+from minivitrl.learner.bench import filled_buffer
 from minivitrl.vit import ViTEncoder
 
 AUX_METHODS = ["vit-mae", "vit-data2vec", "vit-contrastive"]

@@ -2,7 +2,7 @@
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from minivitrl.bench import conv2d_flops
+from minivitrl.learner.bench import conv2d_flops
 from minivitrl.checks.lesson09 import SmallCNN
 from minivitrl.utils import soft_update
 

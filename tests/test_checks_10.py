@@ -2,8 +2,8 @@
 import torch
 
 from _checks import both_directions
-from minivitrl.frames import mix_indices
-from minivitrl.pretrain import load_encoder_weights
+from minivitrl.experiment.frames import mix_indices
+from minivitrl.experiment.pretrain import load_encoder_weights
 
 # ---------------------------------------------------------------- the mix
 

@@ -273,7 +273,7 @@ def test_gl_backend_is_headless():
 
 def test_random_returns_are_seeded_and_use_the_tasks_action_repeat():
     from minivitrl.envs import random_returns
-    from minivitrl.runs import random_level
+    from minivitrl.experiment.runs import random_level
 
     a = random_returns("cartpole-swingup", 3, seed=0)
     assert a == random_returns("cartpole-swingup", 3, seed=0)  # reproducible
@@ -291,8 +291,8 @@ def test_random_returns_are_seeded_and_use_the_tasks_action_repeat():
 def test_plot_runs_draws_the_random_band(tmp_path):
     import json
 
-    from minivitrl.runs import plot_runs, random_level
-    from minivitrl.runfolder import COLUMNS
+    from minivitrl.experiment.runs import plot_runs, random_level
+    from minivitrl.experiment.runfolder import COLUMNS
 
     run = tmp_path / "run"
     run.mkdir()
@@ -314,7 +314,7 @@ def test_plot_runs_draws_the_random_band(tmp_path):
 def test_plot_runs_draws_reference_runs_under_the_run(tmp_path):
     """`make demo`: the shipped runs are drawn dashed beside the demo, labelled as shipped,
     and their own values (not the demo's) are what their lines carry."""
-    from minivitrl.runs import plot_runs
+    from minivitrl.experiment.runs import plot_runs
 
     ref = Path(__file__).parent.parent / "results" / "cpu-10k" / "cartpole-swingup-rad-s1"
     run = tmp_path / "run"

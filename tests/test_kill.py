@@ -21,7 +21,7 @@ import pytest
 import torch
 
 import minivitrl
-from minivitrl.runfolder import RunFolder
+from minivitrl.experiment.runfolder import RunFolder
 
 PACKAGE_ROOT = str(Path(minivitrl.__file__).resolve().parents[1])
 ARGS = ["--task", "cartpole-swingup", "--method", "rad", "--seed", "4", "--budget", "smoke",
@@ -35,7 +35,7 @@ import importlib, io, os, signal, sys
 import minivitrl, torch
 from minivitrl import cli
 from minivitrl.sac import SACAgent
-T = importlib.import_module("minivitrl.train")
+T = importlib.import_module("minivitrl.experiment.train")
 kind, _, n = sys.argv[1].partition("@")
 n, calls = int(n or 0), [0]
 

@@ -13,7 +13,7 @@ from minivitrl.cli import main
 from minivitrl.config import make_config
 from minivitrl.errors import ConfigError, RunFolderError
 from minivitrl.replay import ReplayBuffer
-from minivitrl.runfolder import RunFolder
+from minivitrl.experiment.runfolder import RunFolder
 
 # A ViT small enough for CPU tests: 40x40 frames, 36x36 crops, 9 tokens of width 32.
 TINY = dict(task="cartpole-swingup", method="vit", image_size=40, crop_size=36, patch_size=12, vit_dim=32,

@@ -1,4 +1,4 @@
-"""minivitrl.report on synthetic run folders with known numbers: Table I cells, the
+"""minivitrl.experiment.report on synthetic run folders with known numbers: Table I cells, the
 bold/italic choice, missing and short runs, IQM arithmetic, and the claims' verdicts."""
 import csv
 import json
@@ -13,7 +13,7 @@ import pytest
 import minivitrl
 from minivitrl import report, stats
 from minivitrl.config import make_config
-from minivitrl.runfolder import COLUMNS
+from minivitrl.experiment.runfolder import COLUMNS
 
 METHODS = report.PAPER_METHODS
 TASK = "cartpole-swingup"  # action repeat 8

@@ -322,7 +322,7 @@ def test_act_centre_crops_and_returns_a_numpy_action(precision):
 
 def test_full_size_rad_update_metrics():
     """The paper-sized encoder (100 -> 84 crop, 9 channels) through one full update."""
-    from minivitrl.methods import make_agent
+    from minivitrl.sac import make_agent
 
     cfg = make_config("smoke", hidden_dim=64, batch_size=4)
     agent = make_agent("rad", (9, 100, 100), 1, cfg)

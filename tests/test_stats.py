@@ -1,4 +1,4 @@
-"""minivitrl.stats against hand-computed values, scipy, and limiting cases."""
+"""minivitrl.experiment.stats against hand-computed values, scipy, and limiting cases."""
 import numpy as np
 import pytest
 from scipy.stats import mannwhitneyu

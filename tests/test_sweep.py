@@ -1,4 +1,4 @@
-"""minivitrl.sweep: the grid, what each run folder's own files say (RunFolder.state: new /
+"""minivitrl.experiment.sweep: the grid, what each run folder's own files say (RunFolder.state: new /
 restartable / resumable / done / foreign), skip-resume-retry in spawned workers, folders a
 sweep must not touch, workers that die with the sweep, the Ray launcher, --dry-run, errors.
 The end-to-end runs use sac-state at the smoke budget (states: seconds, not minutes)."""
@@ -15,7 +15,7 @@ import torch
 
 import minivitrl
 from minivitrl import sweep
-from minivitrl.runfolder import CHECKPOINT_FIELDS, CHECKPOINT_FORMAT, COLUMNS, RunFolder
+from minivitrl.experiment.runfolder import CHECKPOINT_FIELDS, CHECKPOINT_FORMAT, COLUMNS, RunFolder
 from minivitrl.cli import main
 from minivitrl.config import BUDGETS, make_config
 from minivitrl.envs import PAPER_TASKS
@@ -281,8 +281,8 @@ def test_a_finished_run_without_its_checkpoint_is_done_and_not_continued(tmp_pat
     import shutil
 
     from minivitrl.errors import RunFolderError
-    from minivitrl.runfolder import RunFolder
-    from minivitrl.train import train
+    from minivitrl.experiment.runfolder import RunFolder
+    from minivitrl.experiment.train import train
 
     shipped = Path(__file__).parent.parent / "results" / "cpu-10k" / "cartpole-swingup-rad-s1"
     run = tmp_path / "cartpole-swingup-rad-s1"

@@ -1,4 +1,4 @@
-"""The training loop (minivitrl.train): run folder contents, the log's units, seeding,
+"""The training loop (minivitrl.experiment.train): run folder contents, the log's units, seeding,
 bit-for-bit resume after a crash, and stopping on a NaN loss.
 
 The expensive part is shared: one uninterrupted run (A) and one run (B) of the same seed
@@ -20,8 +20,8 @@ import torch
 from minivitrl.config import make_config
 from minivitrl.errors import RunFolderError
 from minivitrl.sac import SACAgent
-from minivitrl.runfolder import COLUMNS
-from minivitrl.train import TrainingDiverged, train
+from minivitrl.experiment.runfolder import COLUMNS
+from minivitrl.experiment.train import TrainingDiverged, train
 
 # 64x64 renders cropped to 56 make each update ~3x cheaper than 100 -> 84 (rendering costs
 # the same); the paper-sized pipeline runs end to end in test_cli.py and test_sac.py.
@@ -29,7 +29,7 @@ SMALL = dict(task="cartpole-swingup", method="rad", seed=3, steps=250, init_step
              eval_every=125, eval_episodes=1, batch_size=16, hidden_dim=64, feature_dim=50,
              replay_capacity=2000, image_size=64, crop_size=56, device="cpu")
 TIMING = ("wall_time", "steps_per_sec")
-train_mod = importlib.import_module("minivitrl.train")  # `minivitrl.train` is also the function
+train_mod = importlib.import_module("minivitrl.experiment.train")  # `minivitrl.experiment.train` is also the function
 
 
 class Recorder:

@@ -2,6 +2,7 @@
 one line that names the bad value and what is valid (CLI: exit 2; API: a MinivitrlError),
 and leaves the file system exactly as it was. Most CLI cases run `cli.main` in-process,
 which is what `python -m minivitrl` runs; test_cli.py runs the real subprocess."""
+import dataclasses
 import hashlib
 import json
 import os
@@ -16,8 +17,8 @@ import torch
 import minivitrl as mv
 from minivitrl import cli, replay
 from minivitrl.errors import ConfigError, ConfigTypeError, MinivitrlError, NotEnoughMemory, RunFolderError
-from minivitrl.report import make_report
-from minivitrl.sweep import make_grid
+from minivitrl.experiment.report import make_report
+from minivitrl.experiment.sweep import make_grid
 
 TINY = dict(task="cartpole-swingup", method="rad", seed=5, action_repeat=25, steps=40, init_steps=30,
             eval_every=40, eval_episodes=1, batch_size=8, hidden_dim=32, feature_dim=32,
@@ -408,6 +409,20 @@ def test_config_defaults_are_the_lesson_budget_and_valid():
     assert cfg.budget == "lesson"
 
 
+def test_a_budget_is_applied_when_the_config_is_made_and_a_config_cannot_change():
+    paper = mv.Config(budget="paper")
+    assert (paper.steps, paper.batch_size, paper.eval_every) == (500_000, 512, 10_000)
+    assert mv.Config(budget="paper", steps=7).steps == 7          # a length given wins
+    frames = mv.Config(budget="cpu-100k", task="walker-walk")    # 100 000 frames / repeat 2
+    assert (frames.steps, frames.eval_every) == (50_000, 5_000)
+    with pytest.raises(ConfigError, match="unknown budget 'papr'; valid: smoke, lesson"):
+        mv.Config(budget="papr")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        paper.steps = 0                                          # it would skip the checks
+    with pytest.raises(ConfigError, match="steps must be a positive integer, got 0"):
+        paper.replace(steps=0)
+
+
 def test_every_budget_builds_a_valid_config_for_every_method():
     for budget in mv.BUDGETS:
         for method in mv.METHODS:
@@ -454,16 +469,16 @@ def test_memory_check_counts_the_checkpoint_copy_and_the_batch(monkeypatch):
     slot = replay.slot_bytes((3, 100, 100), 6)
     monkeypatch.setattr(replay, "available_memory", lambda: int(1.5 * 10_000 * slot / 0.9))
     with pytest.raises(NotEnoughMemory, match="checkpoint copy"):  # the buffer fits, its copy not
-        cfg.validate()
+        cfg.replace()  # a Config is checked when it is made
     monkeypatch.setattr(replay, "available_memory", lambda: int(2.001 * 10_000 * slot / 0.9))
     with pytest.raises(NotEnoughMemory, match="batch_size of at most"):  # buffer + copy fit, batch not
-        cfg.validate()
+        cfg.replace()
     monkeypatch.setattr(replay, "available_memory", lambda: int(2.2 * 10_000 * slot / 0.9))
-    cfg.validate()
+    cfg.replace()
     # A 200-step run fills at most 401 slots, so a big capacity is not held against it.
     short = mv.make_config("smoke", replay_capacity=10_000_000, batch_size=32)
     assert mv.config.replay_slots(short) == 401
-    short.validate()
+    short.replace()
 
 
 def test_checkpoints_hold_only_tensors_and_plain_values(done_run):
@@ -476,7 +491,7 @@ def test_checkpoints_hold_only_tensors_and_plain_values(done_run):
 def test_a_second_writer_is_refused_and_writes_nothing(done_run, tmp_path):
     """A run holds its folder's lock while it writes (a sweep restarted beside a worker
     still running): a second train into the same folder is refused in one line."""
-    from minivitrl.runfolder import RunFolder
+    from minivitrl.experiment.runfolder import RunFolder
 
     run = _copy(done_run, tmp_path)
     before = snapshot(tmp_path)

@@ -1,4 +1,4 @@
-"""minivitrl.video, `train --video`, `watch` and the episode player (issue 18): a GIF holds
+"""minivitrl.experiment.video, `train --video`, `watch` and the episode player (issue 18): a GIF holds
 one frame per agent step of what the agent saw, at the control rate, within palette error;
 a run with --video is the run without it; `watch` replays a checkpoint reproducibly and
 says in one line what is wrong with a bad RUN_DIR."""
@@ -93,10 +93,10 @@ def test_video_is_a_flag_and_a_run_from_before_the_field_still_loads(tmp_path):
     import argparse
     import json
 
-    from minivitrl.runfolder import RunFolder
+    from minivitrl.experiment.runfolder import RunFolder
 
     parser = argparse.ArgumentParser()
-    cli.add_config_flags(parser)
+    mv.config.add_config_flags(parser)
     assert [parser.parse_args(a).video for a in ([], ["--video"], ["--no-video"])] == [None, True, False]
     with pytest.raises(ConfigError, match="video must be true or false, got 'yes'"):
         mv.Config(video="yes").validate()

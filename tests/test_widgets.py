@@ -1,4 +1,4 @@
-"""minivitrl.widgets: the live figures' fallback PNG and redraws, the attention weights they
+"""minivitrl.learner.widgets: the live figures' fallback PNG and redraws, the attention weights they
 show, the learning curve fed by `train`'s callback, and `train_live`, which continues an
 interrupted run instead of deleting it (lessons 03-07)."""
 import base64
@@ -13,7 +13,7 @@ import torch
 import minivitrl as mv
 from minivitrl import widgets
 from minivitrl.auxiliary import MAE
-from minivitrl.runs import load_run
+from minivitrl.experiment.runs import load_run
 
 pytest.importorskip("ipywidgets")
 WIDGET = "application/vnd.jupyter.widget-view+json"

@@ -176,7 +176,7 @@ def set_up(deps: Path, device: str) -> tuple[dict, dict]:
 # --- one stage ------------------------------------------------------------------------------
 
 def grid(stage: str, args):
-    from minivitrl.sweep import make_grid
+    from minivitrl.experiment.sweep import make_grid
 
     budget, overrides = STAGES[stage]
     return make_grid(args.methods, [args.task], args.seeds, budget, str(args.runs / stage),
@@ -186,8 +186,8 @@ def grid(stage: str, args):
 def states(cfgs) -> dict:
     """{run name: [state, step]}: RunFolder's state (new / restartable / resumable / done /
     foreign) and the run's last evaluation step."""
-    from minivitrl.runfolder import RunFolder
-    from minivitrl.sweep import run_name
+    from minivitrl.experiment.runfolder import RunFolder
+    from minivitrl.experiment.sweep import run_name
 
     return {run_name(c): [RunFolder(c.out).state(c).name, (RunFolder(c.out).eval_steps() or [0])[-1]]
             for c in cfgs}
@@ -196,8 +196,8 @@ def states(cfgs) -> dict:
 def seed_from_results(cfgs, results: Path) -> None:
     """On a fresh machine, the finished runs shipped in results/ count as done (their log ends at
     the last evaluation); the unfinished ones start again (their checkpoints never travel)."""
-    from minivitrl.runfolder import RunFolder
-    from minivitrl.sweep import run_name
+    from minivitrl.experiment.runfolder import RunFolder
+    from minivitrl.experiment.sweep import run_name
 
     for cfg in cfgs:
         src, dst = results / run_name(cfg), Path(cfg.out)
@@ -223,7 +223,7 @@ def wait(sweep: subprocess.Popen, stop_at: float) -> bool:
 
 def run_sweep(stage: str, args, env: dict, stop_at: float) -> tuple[str, dict, dict]:
     """Run the stage's sweep until it ends or `stop_at`; returns (why it ended, before, after)."""
-    from minivitrl.runfolder import RunFolder
+    from minivitrl.experiment.runfolder import RunFolder
 
     cfgs = grid(stage, args)
     seed_from_results(cfgs, args.results / f"gpu-{stage}")
@@ -267,8 +267,8 @@ def run_sweep(stage: str, args, env: dict, stop_at: float) -> tuple[str, dict, d
 
 def ship(stage: str, args, env: dict) -> int:
     """Copy each finished run's small files into results/gpu-STAGE/ and rewrite the report."""
-    from minivitrl.runfolder import RunFolder
-    from minivitrl.sweep import run_name
+    from minivitrl.experiment.runfolder import RunFolder
+    from minivitrl.experiment.sweep import run_name
 
     results, done = args.results / f"gpu-{stage}", 0
     results.mkdir(parents=True, exist_ok=True)

@@ -22,7 +22,7 @@ RAD's own values where our Config has no such field (Adam beta1 0.9 for actor an
 
 The run folder is laid out as `train` writes it: config.json (method `rad-reference`, so
 `plot` labels it and it never collides with our `rad` runs), metrics.csv in
-`minivitrl.runs.COLUMNS` (one train row per episode with that episode's mean losses, one
+`minivitrl.experiment.runs.COLUMNS` (one train row per episode with that episode's mean losses, one
 eval row per evaluation), machine.jsonl, and checkpoint.pt after each evaluation (the agent,
 its optimisers, the buffer's filled part, every RNG, the log's length), so a killed run
 continues with `--resume` exactly where it was: `python -m minivitrl plot OUT/* runs/...`.
@@ -54,10 +54,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from minivitrl.bench import machine_info  # noqa: E402
+from minivitrl.learner.bench import machine_info  # noqa: E402
 from minivitrl.config import make_config  # noqa: E402
 from minivitrl.envs import make_env  # noqa: E402
-from minivitrl.runfolder import COLUMNS  # noqa: E402
+from minivitrl.experiment.runfolder import COLUMNS  # noqa: E402
 
 FORMAT = "minivitrl-rad-reference-1"
 LOSS_KEYS = {"train_critic/loss": "critic_loss", "train_actor/loss": "actor_loss",

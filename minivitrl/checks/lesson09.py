@@ -8,7 +8,7 @@ import numbers
 import torch
 from torch import nn
 
-from ..bench import conv2d_flops, count_flops
+from ..learner.bench import conv2d_flops, count_flops
 from ._harness import check, generator
 from .lesson04 import _ema_pairs
 

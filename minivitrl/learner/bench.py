@@ -14,8 +14,6 @@ convolution shaped like the CNN's first layer in the same precision.
 from __future__ import annotations
 
 import json
-import os
-import platform
 import resource
 import statistics
 import time
@@ -24,10 +22,12 @@ import torch
 
 from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
-from .config import make_config
-from .methods import METHODS, make_agent
-from .replay import ReplayBuffer
-from .utils import PRECISIONS, bf16_supported, pick_device
+from ..config import make_config
+from ..envs import make_env
+from ..methods import METHODS
+from ..replay import ReplayBuffer
+from ..sac import make_agent
+from ..utils import PRECISIONS, bf16_supported, machine_info, pick_device  # noqa: F401  (lesson 09: bench.machine_info)
 
 # torch's counter knows the CUDA attention kernels but not the CPU one SDPA picks here:
 # without these two formulas the ViT's attention would count as zero FLOPs.
@@ -38,18 +38,6 @@ CPU_SDPA_FLOPS = {
     _aten._scaled_dot_product_flash_attention_for_cpu_backward:
         lambda grad, q, k, v, *args, out_shape=None, **kw: sdpa_backward_flop_count(grad, q, k, v),
 }
-
-
-def machine_info() -> dict:
-    model = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            model = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return {"cpu": model, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
-            "bf16_native": bf16_supported(torch.device("cpu")),
-            "torch": torch.__version__, "cuda": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
 
 
 def conv2d_flops(x_shape, w_shape, stride: int = 1) -> int:
@@ -174,8 +162,6 @@ def bench_update(method: str, batch_size: int, repeats: int, device: str, buf: R
 
 def bench_env(task: str = "cartpole-swingup", steps: int = 30) -> float:
     """Median ms of one agent step (action repeat physics steps + one 100x100 render)."""
-    from .envs import make_env
-
     env = make_env(task, 0)
     env.reset()
     times = []

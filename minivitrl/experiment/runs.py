@@ -5,7 +5,10 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from .errors import RunFolderError
+import numpy as np
+
+from ..envs import RANDOM_EPISODES, random_returns
+from ..errors import RunFolderError
 from .runfolder import COLUMNS, RunFolder, write_atomic  # noqa: F401  (COLUMNS: metrics.csv's columns, in order)
 
 
@@ -35,13 +38,9 @@ def load_run(run_dir) -> Run:
                [r for r in rows if r["kind"] == "eval"])
 
 
-def random_level(task: str, action_repeat: int = 0, episodes: int = 20) -> tuple[float, float]:
+def random_level(task: str, action_repeat: int = 0, episodes: int = RANDOM_EPISODES) -> tuple[float, float]:
     """(mean, std) return of uniformly random actions on `task` (envs.random_returns, seed 0):
     the band a learning curve must clear to show learning (lessons 05, 08)."""
-    import numpy as np
-
-    from .envs import random_returns
-
     returns = random_returns(task, episodes, seed=0, action_repeat=action_repeat or None)
     return float(np.mean(returns)), float(np.std(returns))
 

@@ -36,8 +36,8 @@ from typing import NamedTuple
 
 import torch
 
-from .config import RESUMABLE_FIELDS, Config
-from .errors import MinivitrlError, RunFolderError
+from ..config import RESUMABLE_FIELDS, Config
+from ..errors import MinivitrlError, RunFolderError
 
 COLUMNS = ["kind", "step", "frame", "episode", "episode_reward", "eval_mean", "eval_std",
            "critic_loss", "actor_loss", "alpha_loss", "aux_loss", "entropy", "q",

@@ -14,55 +14,32 @@ Only the trunk is saved and loaded: patch embedding, positional embedding, mask 
 blocks, final norm. The projection `fc`/`ln` (the critic's head) is never trained by MAE,
 so the RL run starts it fresh, as it does the actor's projection.
 
-`train --init-encoder DIR` starts an RL run from such a trunk (`init_encoder`); with
+`train --init-encoder DIR` starts an RL run from such a trunk (`pretrained_trunk`); with
 `--encoder-mode frozen` the trunk never moves: it gets no gradient and no optimiser owns it,
 and its EMA target, a copy of the same weights, stays equal to it (the EMA of a constant).
 """
 from __future__ import annotations
 
 import csv
-import dataclasses
 import time
 from pathlib import Path
 
 import torch
 
-from .augment import center_crop, random_crop
-from .config import Config, make_config
-from .errors import ConfigError, RunFolderError
+from tqdm.auto import tqdm
+
+from ..augment import center_crop, random_crop
+from ..config import Config, make_config
+from ..encoders import load_encoder_weights, trunk_state_dict  # noqa: F401  (lesson 10 reads them here)
+from ..errors import ConfigError, RunFolderError
+from ..sac import adam, make_encoder
+from ..utils import set_seed
+from .frames import make_frames
 
 ENCODER_FORMAT = "minivitrl-encoder-1"
 # The fields a pre-trained trunk must agree on with the run that loads it, and the decoder's.
 ENCODER_FIELDS = ("frame_stack", "crop_size", "patch_size", "vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim")
 MAE_FIELDS = ("mae_mask_ratio", "mae_decoder_dim", "mae_decoder_depth", "mae_decoder_heads")
-PROJECTION = ("fc.", "ln.")
-
-
-def trunk_state_dict(encoder) -> dict:
-    """The encoder's weights but its projection head (`fc`, `ln`): what pre-training learns."""
-    return {k: v.detach().clone() for k, v in encoder.state_dict().items() if not k.startswith(PROJECTION)}
-
-
-def load_encoder_weights(encoder, trunk: dict):
-    """Copy pre-trained trunk weights into `encoder`, leaving its projection head as it is.
-
-    The keys must be exactly the encoder's trunk keys: a missing key would leave a random
-    layer under pre-trained ones, an extra one (a projection, another model's) would be
-    dropped unseen, so either is a ConfigError naming the keys; so is a shape that differs.
-    Returns the encoder."""
-    want = {k: v for k, v in encoder.state_dict().items() if not k.startswith(PROJECTION)}
-    missing, unexpected = sorted(set(want) - set(trunk)), sorted(set(trunk) - set(want))
-    if missing or unexpected:
-        raise ConfigError(f"the pre-trained weights do not fit the encoder's trunk: missing "
-                          f"{', '.join(missing) or 'none'}; unexpected {', '.join(unexpected) or 'none'}")
-    for k, v in want.items():
-        if tuple(trunk[k].shape) != tuple(v.shape):
-            raise ConfigError(f"the pre-trained {k} has shape {tuple(trunk[k].shape)}, the encoder's "
-                              f"{tuple(v.shape)}: pre-train with the run's ViT fields")
-    with torch.no_grad():
-        for k, v in want.items():
-            v.copy_(trunk[k])
-    return encoder
 
 
 def read_encoder(folder) -> dict:
@@ -80,21 +57,17 @@ def read_encoder(folder) -> dict:
     return data
 
 
-def init_encoder(encoder, cfg: Config):
-    """`make_agent`'s step before SAC is built on `encoder`: load `cfg.init_encoder`'s trunk
-    (its ViT fields must equal the run's) and, if `cfg.encoder_mode` is frozen, freeze it."""
-    if cfg.init_encoder:
-        data = read_encoder(cfg.init_encoder)
-        differ = [f"{k} {data['config'][k]} (run: {getattr(cfg, k)})" for k in ENCODER_FIELDS
-                  if data["config"].get(k) != getattr(cfg, k)]
-        if differ:
-            raise ConfigError(f"{cfg.init_encoder} was pre-trained with another ViT: {'; '.join(differ)}")
-        load_encoder_weights(encoder, data["trunk"])
-    if cfg.encoder_mode == "frozen":
-        for name, p in encoder.named_parameters():
-            if not name.startswith(PROJECTION):
-                p.requires_grad_(False)
-    return encoder
+def pretrained_trunk(cfg: Config) -> dict | None:
+    """The trunk `train` hands to `make_agent` for `cfg.init_encoder` (None without one); its
+    ViT fields must equal the run's, or the weights would not mean what the run's layers do."""
+    if not cfg.init_encoder:
+        return None
+    data = read_encoder(cfg.init_encoder)
+    differ = [f"{k} {data['config'][k]} (run: {getattr(cfg, k)})" for k in ENCODER_FIELDS
+              if data["config"].get(k) != getattr(cfg, k)]
+    if differ:
+        raise ConfigError(f"{cfg.init_encoder} was pre-trained with another ViT: {'; '.join(differ)}")
+    return data["trunk"]
 
 
 def _positive(**values) -> None:
@@ -104,10 +77,8 @@ def _positive(**values) -> None:
 
 
 def build(cfg: Config):
-    """The ViT and the MAE decoder of `cfg`, made by the registry that builds vit-mae."""
-    from .methods import METHODS
-
-    return METHODS["vit-mae"][0](cfg, (3 * cfg.frame_stack, cfg.image_size, cfg.image_size))
+    """The ViT and the MAE decoder of `cfg`, made as the agent of vit-mae makes them."""
+    return make_encoder("vit-mae", cfg, (3 * cfg.frame_stack, cfg.image_size, cfg.image_size))
 
 
 @torch.no_grad()
@@ -124,11 +95,6 @@ def pretrain(frames, out, steps: int = 1_000, batch_size: int = 64, lr: float | 
     steps of `batch_size` random crops; writes encoder.pt, loss.csv, reconstructions.pt in
     `out` (see the module docstring) and returns it. lr defaults to the RL run's cfg.lr,
     the rate lesson 07's auxiliary optimiser trains the same MAE with."""
-    from tqdm.auto import tqdm
-
-    from .sac import adam
-    from .utils import set_seed
-
     cfg = cfg or make_config("lesson")
     _positive(steps=steps, batch_size=batch_size, log_every=log_every)
     if tuple(frames.frames.shape[1:]) != (3, cfg.image_size, cfg.image_size):
@@ -172,7 +138,7 @@ def pretrain(frames, out, steps: int = 1_000, batch_size: int = 64, lr: float | 
 def load_for_viewer(folder):
     """(encoder, mae, crops) of a `pretrain` folder, for `widgets.mae_viewer(*...)`."""
     data = read_encoder(folder)
-    cfg = dataclasses.replace(Config(), **data["config"])
+    cfg = Config(**data["config"])
     encoder, mae = build(cfg)
     load_encoder_weights(encoder, data["trunk"])
     mae.load_state_dict(data["mae"])
@@ -205,8 +171,6 @@ def add_pretrain_parser(sub) -> None:
 
 
 def pretrain_command(args) -> int:
-    from .frames import make_frames
-
     cfg = make_config("lesson", task=args.task)
     _positive(steps=args.steps, batch_size=args.batch_size, expert_steps=args.expert_steps)
     if args.episodes < 2:

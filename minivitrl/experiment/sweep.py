@@ -29,15 +29,19 @@ import time
 import traceback
 from pathlib import Path
 
+import numpy as np
+import torch
 from tqdm.auto import tqdm
 
-from .config import Config, make_config
-from .envs import PAPER_TASKS, check_task
-from .errors import ConfigError, RunFolderError
-from .methods import check_method, uses_pixels
+from ..config import Config, add_config_flags, config_overrides, make_config
+from ..envs import PAPER_TASKS, check_task, make_env
+from ..errors import ConfigError, RunFolderError
+from ..methods import PAPER_METHODS, check_method, uses_pixels
+from ..replay import ReplayBuffer
+from ..sac import make_agent
 from .runfolder import RunFolder, read_json, write_atomic
+from .train import train
 
-PAPER_METHODS = ("rad", "vit", "vit-mae", "vit-data2vec", "vit-contrastive")
 RAY_CONNECT_TIMEOUT_S = 10  # a --address nothing answers at fails after this, not after Ray's minutes of retries
 RESULT_FILES = ("config.json", "metrics.csv", "machine.jsonl", "error.txt")
 
@@ -85,10 +89,6 @@ def run_one(cfg_dict: dict, threads: int, log: str | None = None) -> dict:
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
         os.dup2(fd, 1)
         os.dup2(fd, 2)
-    import torch
-
-    from .train import train
-
     torch.set_num_threads(threads)
     (run_dir / "error.txt").unlink(missing_ok=True)
     error = None
@@ -275,16 +275,8 @@ def measure(cfgs: list[Config], threads: int, updates: int = 4) -> dict:
     """The terms of `estimate_seconds`, measured here with `threads` torch threads:
     {'startup': {(task, pixels): s}, 'env': {(task, pixels): s per step}, 'agent': {method: (s per
     update, s per action)}}. Start-up = a fresh interpreter importing the trainer + 2 envs."""
-    import numpy as np
-    import torch
-
-    from .envs import make_env
-    from .methods import make_agent
-    from .replay import ReplayBuffer
-    from .train import _env_kwargs
-
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-c", "import minivitrl.train"], check=True)
+    subprocess.run([sys.executable, "-c", "import minivitrl.experiment.train"], check=True)
     imports, times = time.perf_counter() - t0, {"startup": {}, "env": {}, "agent": {}}
     before = torch.get_num_threads()
     torch.set_num_threads(threads)
@@ -294,7 +286,7 @@ def measure(cfgs: list[Config], threads: int, updates: int = 4) -> dict:
             if env_key in times["env"] and cfg.method in times["agent"]:
                 continue
             t0 = time.perf_counter()
-            env = make_env(cfg.task, 0, **_env_kwargs(cfg))
+            env = make_env(cfg.task, 0, **cfg.env_kwargs())
             times["startup"][env_key] = imports + 2 * (time.perf_counter() - t0)
             buf = ReplayBuffer.for_env(env, 1_000)
             obs, _ = env.reset()
@@ -373,8 +365,6 @@ def dry_run(cfgs: list[Config], workers: int, threads: int) -> float:
 
 
 def add_sweep_parser(sub) -> None:
-    from .cli import add_config_flags
-
     p = sub.add_parser("sweep", help="a grid of methods x tasks x seeds, resumable (local or Ray)",
                        description="Every (method, task, seed) is a `train` run folder OUT/TASK-METHOD-sSEED. "
                                    "Finished runs are skipped, interrupted ones resumed, failed ones retried.")
@@ -395,10 +385,8 @@ def add_sweep_parser(sub) -> None:
 
 
 def sweep_command(args) -> int:
-    from .cli import _fail, config_overrides
-
     if args.workers < 1 or (args.threads is not None and args.threads < 1):
-        return _fail("--workers and --threads must be at least 1")
+        raise ConfigError("--workers and --threads must be at least 1")
     overrides = config_overrides(args, exclude=("task", "method", "seed", "out"))
     cfgs = make_grid(args.methods, args.tasks, args.seeds, overrides.pop("budget") or None, args.out, **overrides)
     threads = args.threads or max(1, (os.cpu_count() or 1) // args.workers)

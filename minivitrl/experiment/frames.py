@@ -30,8 +30,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .errors import ConfigError, RunFolderError
-from .replay import stack_indices
+from ..config import make_config
+from ..envs import make_env
+from ..errors import ConfigError, RunFolderError
+from ..replay import stack_indices
+from ..sac import make_agent
+from .runfolder import RunFolder
+from .runs import load_run
+from .train import train
 
 FRAMES_FORMAT = "minivitrl-frames-1"
 SOURCES = ("random", "expert", "mix")
@@ -103,8 +109,6 @@ def collect(task: str, policy, episodes: int, seed: int = 0, image_size: int = 1
     """Roll out `policy(state) -> action in [-1, 1]^A` for `episodes` episodes of `task`,
     rendering one frame per reset and agent step. The env runs on states (the policy's
     input) and `render()` draws the same physics: what a pixel env would have shown."""
-    from .envs import make_env
-
     if not isinstance(episodes, int) or episodes < 2:
         raise ConfigError(f"episodes must be an integer >= 2 (at least one to train on and one held out), "
                           f"got {episodes!r}")
@@ -140,17 +144,12 @@ def random_policy(action_dim: int, seed: int = 0):
 
 def expert_policy(run_dir):
     """The deterministic (mean) action of a finished `sac-state` run's final checkpoint."""
-    from .envs import make_env
-    from .methods import make_agent
-    from .runfolder import RunFolder
-
     folder = RunFolder(run_dir)
-    cfg = folder.config()
+    cfg = folder.config().replace(device="cpu")
     if cfg.method != "sac-state":
         raise ConfigError(f"{run_dir} is a {cfg.method} run; an expert for frame collection is a sac-state run")
     ckpt = folder.checkpoint()  # weights only, format checked
     env = make_env(cfg.task, cfg.seed, pixels=False, action_repeat=cfg.resolved_action_repeat())
-    cfg.device = "cpu"
     agent = make_agent("sac-state", env.observation_shape, env.action_dim, cfg)
     agent.load_state_dict(ckpt["agent"])
     return lambda state: agent.act(np.asarray(state, np.float32), deterministic=True)
@@ -218,15 +217,11 @@ def make_frames(task: str, source: str, folder, episodes: int = 10, expert_steps
                                          image_size=image_size), ratio, seed=seed)
         frames.save(path)
         return frames
-    from .envs import make_env
-
     info = {"source": source}
     if source == "random":
         policy = random_policy(make_env(task, seed, pixels=False).action_dim, seed)
     else:
         run_dir = train_expert(task, folder / "expert-sac-state", expert_steps, seed, progress)
-        from .runs import load_run
-
         info.update(expert_run=str(run_dir), expert_steps=expert_steps,
                     expert_eval_return=load_run(run_dir).eval[-1]["eval_mean"])
         policy = expert_policy(run_dir)
@@ -239,11 +234,6 @@ def make_frames(task: str, source: str, folder, episodes: int = 10, expert_steps
 
 def train_expert(task: str, out, steps: int, seed: int = 1, progress: bool = False) -> Path:
     """A `sac-state` run of `steps` agent steps in `out` (lesson 04), or the finished one there."""
-    from .config import make_config
-    from .errors import RunFolderError
-    from .runfolder import RunFolder
-    from .train import train
-
     init = min(1_000, steps // 3)
     cfg = make_config(None, task=task, method="sac-state", seed=seed, steps=steps, init_steps=init,
                       eval_every=max(1, steps // 3), out=str(out), device="cpu")

@@ -21,7 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ConfigError, RunFolderError
+from ..envs import make_env
+from ..errors import ConfigError, RunFolderError
+from ..sac import make_agent
+from .runfolder import RunFolder
 
 # At most this many frames go into the one palette of a GIF (an even subsample of longer
 # episodes): enough to see every colour a DMC scene has, a bounded cost for 1000-step ones.
@@ -140,13 +143,6 @@ def load_policy(run_dir):
     loaded weights-only (no code from the file runs), on the CPU (watching needs no
     accelerator); the env is the run's evaluation env, freshly seeded (seed + 100 000).
     Raises RunFolderError naming what is missing or damaged."""
-    import dataclasses
-
-    from .envs import make_env
-    from .methods import make_agent
-    from .runfolder import RunFolder
-    from .train import _env_kwargs
-
     path = Path(run_dir)
     if not path.is_dir():
         raise RunFolderError(f"{path} is not a folder; give a run folder written by `train` "
@@ -157,9 +153,9 @@ def load_policy(run_dir):
         raise RunFolderError(f"{path} holds no checkpoint.pt yet: a run writes it after its first "
                              f"evaluation; train the run, or wait for its first evaluation")
     folder = RunFolder(path)
-    cfg = dataclasses.replace(folder.config(), device="cpu")
+    cfg = folder.config().replace(device="cpu")
     ckpt = folder.checkpoint(mmap=True)  # the replay is never read
-    env = make_env(cfg.task, cfg.seed + 100_000, **_env_kwargs(cfg))
+    env = make_env(cfg.task, cfg.seed + 100_000, **cfg.env_kwargs())
     agent = make_agent(cfg.method, env.observation_shape, env.action_dim, cfg)
     try:
         agent.load_state_dict(ckpt["agent"])

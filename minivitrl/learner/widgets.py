@@ -14,15 +14,17 @@ import shutil
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
-from .errors import RunFolderError
-from .runfolder import RunFolder
-from .runs import load_run
-from .train import train
-from .vit import patchify, random_masking, unpatchify
+from ..errors import ConfigError, RunFolderError
+from ..experiment.runfolder import RunFolder
+from ..experiment.runs import load_run
+from ..experiment.train import train
+from ..experiment.video import Episode, check_frames
+from ..vit import patchify, random_masking, unpatchify
 
 
 def png(fig: Figure) -> bytes:
@@ -329,10 +331,7 @@ class EpisodePlayer(Live):
 
     def __init__(self, frames, rewards, actions, step_seconds: float = 0.1, title: str = ""):
         import ipywidgets as w
-        import numpy as np
 
-        from .errors import ConfigError
-        from .video import check_frames
 
         frames = check_frames(frames)
         rewards = np.asarray(rewards, np.float64).reshape(-1)
@@ -355,7 +354,6 @@ class EpisodePlayer(Live):
     def _background(self, title: str, actions) -> None:
         """Draw the figure once without frame and cursor; keep its pixels and where the
         frame and the cursor go in them."""
-        import numpy as np
         from matplotlib.backends.backend_agg import FigureCanvasAgg
 
         fig = Figure(figsize=(3.6, 5.0), dpi=100, layout="constrained")
@@ -391,7 +389,6 @@ class EpisodePlayer(Live):
     def draw_step(self, step: int):
         """The picture at agent step `step`, (H, W, 3) uint8: the frame scaled to its place
         (nearest pixel), a red cursor on both traces."""
-        import numpy as np
 
         out = self.pixels.copy()
         rows, cols = self.frame_at
@@ -425,14 +422,11 @@ def episode_player(episode, rewards=None, actions=None, step_seconds: float = 0.
                    title: str = "") -> EpisodePlayer:
     """An `EpisodePlayer` of a recorded episode (`video.record_episode`), or of arrays:
     frames (T, H, W, 3) uint8, rewards (T,), actions (T, A)."""
-    from .video import Episode
 
     if isinstance(episode, Episode):
         if episode.frames is None:
-            from .errors import ConfigError
-            raise ConfigError("this episode was recorded with frames=False: record it with frames=True")
+                raise ConfigError("this episode was recorded with frames=False: record it with frames=True")
         return EpisodePlayer(episode.frames, episode.rewards, episode.actions, episode.step_seconds, title)
     if rewards is None or actions is None:
-        from .errors import ConfigError
         raise ConfigError("give a recorded Episode, or frames together with rewards= and actions=")
     return EpisodePlayer(episode, rewards, actions, step_seconds, title)

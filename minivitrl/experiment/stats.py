@@ -17,7 +17,7 @@ import math
 import numpy as np
 from scipy.stats import trim_mean
 
-from .errors import ConfigError
+from ..errors import ConfigError
 
 
 def normalize(scores, low, high):

@@ -17,14 +17,13 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from .bench import machine_info
-from .config import Config, make_config, replay_slots
-from .envs import make_env
-from .errors import ConfigTypeError, MinivitrlError, RunFolderError
-from .methods import make_agent, uses_pixels
-from .replay import ReplayBuffer
+from ..config import Config, make_config, replay_slots
+from ..envs import make_env
+from ..errors import ConfigTypeError, MinivitrlError, RunFolderError
+from ..replay import ReplayBuffer
 from .runfolder import MetricsLog, RunFolder
-from .utils import numpy_state, numpy_state_tuple, rng_states, set_rng_states, set_seed
+from ..sac import make_agent
+from ..utils import machine_info, numpy_state, numpy_state_tuple, rng_states, set_rng_states, set_seed
 from .video import record_episode, save_episode
 
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
@@ -58,11 +57,6 @@ def _check_finite(metrics: dict, step: int, run_dir: Path, ckpt_step: int, lr: f
                                    f"(step {ckpt_step}) in {run_dir} is kept: resume it with a lower "
                                    f"learning rate (python -m minivitrl train --resume --out {run_dir} "
                                    f"--lr {lr / 2:g}) or check the inputs")
-
-
-def _env_kwargs(cfg: Config) -> dict:
-    return dict(action_repeat=cfg.resolved_action_repeat(), pixels=uses_pixels(cfg.method),
-                image_size=cfg.image_size, frame_stack=cfg.frame_stack)
 
 
 # --- the loop ----------------------------------------------------------------------------
@@ -99,8 +93,8 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         ckpt = folder.checkpoint()
 
     set_seed(cfg.seed)
-    env = make_env(cfg.task, cfg.seed, **_env_kwargs(cfg))
-    eval_env = make_env(cfg.task, cfg.seed + 100_000, **_env_kwargs(cfg))
+    env = make_env(cfg.task, cfg.seed, **cfg.env_kwargs())
+    eval_env = make_env(cfg.task, cfg.seed + 100_000, **cfg.env_kwargs())
     agent = make_agent(cfg.method, env.observation_shape, env.action_dim, cfg)
     slots = replay_slots(cfg) if ckpt is None else max(replay_slots(cfg), ckpt["replay"].get("size", 0))
     buffer = ReplayBuffer.for_env(env, slots)

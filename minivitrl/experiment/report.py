@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from . import stats
-from .envs import ACTION_REPEAT, PAPER_TASKS
-from .errors import ConfigError, RunFolderError
+from ..envs import ACTION_REPEAT, PAPER_TASKS, RANDOM_EPISODES, random_returns
+from ..errors import ConfigError, RunFolderError
+from ..methods import PAPER_METHODS
 from .runfolder import RunFolder, read_json
 from .runs import load_run
-from .sweep import PAPER_METHODS
 
 VIT_METHODS = PAPER_METHODS[1:]
 CLAIMS = [  # the paper's three claims, each a list of "X is ahead of Y"
@@ -350,10 +350,8 @@ def plot_curves(data, random: dict, out=None):
     return fig
 
 
-def random_levels(data, episodes: int = 10, seed: int = 0) -> dict:
+def random_levels(data, episodes: int = RANDOM_EPISODES, seed: int = 0) -> dict:
     """{task: returns of uniformly random actions}, with the runs' action repeat (states only)."""
-    from .envs import random_returns
-
     repeat = {t: c["action_repeat"] or None for (t, _, _), c in data["configs"].items()}
     return {t: random_returns(t, episodes, seed, action_repeat=repeat.get(t)) for t in data["tasks"]}
 
@@ -390,10 +388,8 @@ def add_report_parser(sub) -> None:
 
 
 def report_command(args) -> int:
-    from .cli import _fail
-
     if args.reps < 100:
-        return _fail(f"--reps must be at least 100, got {args.reps}")
+        raise ConfigError(f"--reps must be at least 100, got {args.reps}")
     data = make_report(args.root, args.at or [None], args.unit, args.out, args.reps, args.seed)
     out = Path(args.out or args.root)
     print((out / "table.md").read_text())
