@@ -127,8 +127,7 @@ class Config:
 
     @property
     def run_name(self) -> str:
-        """The run folder's default name, `{task}-{method}-s{seed}` (under runs/)."""
-        return f"{self.task}-{self.method}-s{self.seed}"
+        return run_name(self.task, self.method, self.seed)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -306,14 +305,18 @@ def default_budget() -> str:
     return os.environ.get("MINIVITRL_BUDGET", "lesson")
 
 
+def run_name(task: str, method: str, seed: int) -> str:
+    """A run folder's name, `{task}-{method}-s{seed}` (under runs/, or a sweep's folder)."""
+    return f"{task}-{method}-s{seed}"
+
+
 def make_config(budget: str | None = None, **overrides) -> Config:
     """The Config of `budget` (default: $MINIVITRL_BUDGET or lesson) with `overrides` (None
     means "not given") and its run folder under runs/ unless `out` is given."""
     given = {k: v for k, v in overrides.items() if v is not None}
     if not given.get("out"):
-        named = {f.name: given.get(f.name, f.default) for f in dataclasses.fields(Config)
-                 if f.name in ("task", "method", "seed")}
-        given["out"] = os.path.join("runs", f"{named['task']}-{named['method']}-s{named['seed']}")
+        named = {f.name: given.get(f.name, f.default) for f in dataclasses.fields(Config)}
+        given["out"] = os.path.join("runs", run_name(named["task"], named["method"], named["seed"]))
     return Config(budget=budget or default_budget(), **given)
 
 

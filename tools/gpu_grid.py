@@ -187,9 +187,8 @@ def states(cfgs) -> dict:
     """{run name: [state, step]}: RunFolder's state (new / restartable / resumable / done /
     foreign) and the run's last evaluation step."""
     from minivitrl.experiment.runfolder import RunFolder
-    from minivitrl.experiment.sweep import run_name
 
-    return {run_name(c): [RunFolder(c.out).state(c).name, (RunFolder(c.out).eval_steps() or [0])[-1]]
+    return {c.run_name: [RunFolder(c.out).state(c).name, (RunFolder(c.out).eval_steps() or [0])[-1]]
             for c in cfgs}
 
 
@@ -197,10 +196,9 @@ def seed_from_results(cfgs, results: Path) -> None:
     """On a fresh machine, the finished runs shipped in results/ count as done (their log ends at
     the last evaluation); the unfinished ones start again (their checkpoints never travel)."""
     from minivitrl.experiment.runfolder import RunFolder
-    from minivitrl.experiment.sweep import run_name
 
     for cfg in cfgs:
-        src, dst = results / run_name(cfg), Path(cfg.out)
+        src, dst = results / cfg.run_name, Path(cfg.out)
         if (src / "metrics.csv").exists() and not dst.exists():
             shutil.copytree(src, dst)
             if RunFolder(cfg.out).state(cfg).name != "done":  # only finished runs are shipped; anything else: start again
@@ -268,16 +266,15 @@ def run_sweep(stage: str, args, env: dict, stop_at: float) -> tuple[str, dict, d
 def ship(stage: str, args, env: dict) -> int:
     """Copy each finished run's small files into results/gpu-STAGE/ and rewrite the report."""
     from minivitrl.experiment.runfolder import RunFolder
-    from minivitrl.experiment.sweep import run_name
 
     results, done = args.results / f"gpu-{stage}", 0
     results.mkdir(parents=True, exist_ok=True)
     for cfg in grid(stage, args):
         if RunFolder(cfg.out).state(cfg).name == "done":
-            (results / run_name(cfg)).mkdir(exist_ok=True)
+            (results / cfg.run_name).mkdir(exist_ok=True)
             for name in SMALL_FILES:
                 if (Path(cfg.out) / name).exists():
-                    shutil.copy(Path(cfg.out) / name, results / run_name(cfg) / name)
+                    shutil.copy(Path(cfg.out) / name, results / cfg.run_name / name)
             done += 1
     for name in ("sweep.json", JOURNAL):
         if (args.runs / stage / name).exists():

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import torch
 
-from ..experiment.frames import mix_indices
 from ..encoders import trunk_state_dict
+from ..experiment.frames import mix_indices
 from ..vit import ViTEncoder
 from ._harness import chi2_z, check, fmt
 

@@ -35,7 +35,7 @@ from ..envs import make_env
 from ..errors import ConfigError, RunFolderError
 from ..replay import stack_indices
 from ..sac import make_agent
-from .runfolder import RunFolder
+from .runfolder import RunFolder, write_atomic
 from .runs import load_run
 from .train import train
 
@@ -73,11 +73,9 @@ class FrameSet:
     def save(self, path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save({"format": FRAMES_FORMAT, "frames": self.frames, "step_in_episode": self.step_in_episode,
-                    "episode": self.episode, "slots": self.slots, "held_out": self.held_out,
-                    "info": self.info}, tmp)
-        tmp.replace(path)
+        write_atomic(path, lambda f: torch.save({
+            "format": FRAMES_FORMAT, "frames": self.frames, "step_in_episode": self.step_in_episode,
+            "episode": self.episode, "slots": self.slots, "held_out": self.held_out, "info": self.info}, f))
         return path
 
 

@@ -46,10 +46,6 @@ RAY_CONNECT_TIMEOUT_S = 10  # a --address nothing answers at fails after this, n
 RESULT_FILES = ("config.json", "metrics.csv", "machine.jsonl", "error.txt")
 
 
-def run_name(cfg: Config) -> str:
-    return f"{cfg.task}-{cfg.method}-s{cfg.seed}"
-
-
 def make_grid(methods, tasks, seeds, budget: str, out: str, **overrides) -> list[Config]:
     """One Config per run, seed-major: a grid stopped half-way holds whole comparisons."""
     methods = list(PAPER_METHODS) if list(methods) == ["all"] else list(dict.fromkeys(methods))
@@ -118,7 +114,7 @@ class _Tracker:
     (tqdm's ETA: the steps left over the steps per second measured so far)."""
 
     def __init__(self, out: Path, cfgs: list[Config], seen: dict, progress: bool):
-        self.path, self.cfgs, self.seen = out / "sweep.json", {run_name(c): c for c in cfgs}, seen
+        self.path, self.cfgs, self.seen = out / "sweep.json", {c.run_name: c for c in cfgs}, seen
         self.started: dict[str, float] = {}
         old = read_json(self.path, "a JSON object of a sweep's runs") if self.path.exists() else {"runs": {}}
         old = old.get("runs") if isinstance(old, dict) else None
@@ -146,10 +142,11 @@ class _Tracker:
         self.bar.set_postfix_str(" | ".join(f"{s} {states.count(s)}" for s in ("done", "running", "failed", "left")))
 
     def poll(self, names, final: bool = False) -> None:
-        """Move the bar by the steps each run has logged since the last poll."""
+        """Move the bar to the step each run's log has reached, back as well as forward: a
+        resumed run's log still holds the rows past its checkpoint until the run cuts them."""
         for n in names:
             step = self.cfgs[n].steps if final else RunFolder(self.cfgs[n].out).last_step()
-            if step > self.seen[n]:
+            if step != self.seen[n] and (step or final):
                 self.bar.update(step - self.seen[n])
                 self.seen[n] = step
 
@@ -163,8 +160,8 @@ def _launch_local(todo, tracker, workers: int, threads: int) -> None:
                 cfg = pending.pop(0)
                 p = ctx.Process(target=run_one, args=(cfg.to_dict(), threads, str(Path(cfg.out) / "sweep.log")))
                 p.start()
-                running[run_name(cfg)] = (cfg, p)
-                tracker.set(run_name(cfg), "running")
+                running[cfg.run_name] = (cfg, p)
+                tracker.set(cfg.run_name, "running")
             time.sleep(1)
             tracker.poll(list(running))
             for name, (cfg, p) in list(running.items()):
@@ -214,10 +211,10 @@ def _wait_ray(ray, todo, tracker, threads: int, gpus: float) -> None:
     # a filesystem every node mounts at the same path, or gets the small files back below)
     futures = {remote.remote({**cfg.to_dict(), "out": os.path.abspath(cfg.out)}, threads): cfg for cfg in todo}
     for cfg in todo:
-        tracker.set(run_name(cfg), "running", "submitted to Ray")
+        tracker.set(cfg.run_name, "running", "submitted to Ray")
     while futures:
         ready, _ = ray.wait(list(futures), num_returns=1, timeout=2)
-        tracker.poll([run_name(c) for c in futures.values()])
+        tracker.poll([c.run_name for c in futures.values()])
         for f in ready:
             cfg = futures.pop(f)
             try:
@@ -229,7 +226,7 @@ def _wait_ray(ray, todo, tracker, threads: int, gpus: float) -> None:
             for n, text in result["files"].items():
                 if not (run_dir / n).exists() or (run_dir / n).read_text() != text:
                     (run_dir / n).write_text(text)
-            tracker.set(run_name(cfg), "failed" if result["error"] else "done", result["error"] or "")
+            tracker.set(cfg.run_name, "failed" if result["error"] else "done", result["error"] or "")
 
 
 def run_sweep(cfgs: list[Config], workers: int = 1, threads: int | None = None, launcher: str = "local",
@@ -241,15 +238,15 @@ def run_sweep(cfgs: list[Config], workers: int = 1, threads: int | None = None, 
     root = Path(cfgs[0].out).parent
     if root.exists() and not root.is_dir():
         raise RunFolderError(f"{root} is a file; a sweep's --out is a folder (new, or a sweep's)")
-    states = {run_name(c): RunFolder(c.out).state(c) for c in cfgs}
+    states = {c.run_name: RunFolder(c.out).state(c) for c in cfgs}
     seen = {n: {"done": c.steps, "resumable": states[n].step}.get(states[n].name, 0)
-            for n, c in ((run_name(c), c) for c in cfgs)}
+            for n, c in ((c.run_name, c) for c in cfgs)}
     ray, started_ray = _connect_ray(address) if launcher == "ray" else (None, False)
     try:
         tracker = _Tracker(root, cfgs, seen, progress)
         todo = []
         for cfg in cfgs:
-            state, name = states[run_name(cfg)], run_name(cfg)
+            state, name = states[cfg.run_name], cfg.run_name
             if state.name == "done":
                 tracker.set(name, "done", f"already finished ({state.detail})")
             elif state.name == "foreign":
@@ -357,7 +354,7 @@ def dry_run(cfgs: list[Config], workers: int, threads: int) -> float:
                                        *times["agent"][cfg.method], from_step,
                                        times["startup"][(cfg.task, uses_pixels(cfg.method))])
         total += seconds
-        print(f"{run_name(cfg):<36}{cfg.steps:>8}{cfg.batch_size:>7}  {(name + ' ' + detail)[:43]:<44}"
+        print(f"{cfg.run_name:<36}{cfg.steps:>8}{cfg.batch_size:>7}  {(name + ' ' + detail)[:43]:<44}"
               f"{_minutes(seconds) if seconds else '-':>9}")
     print(f"total: {len(cfgs)} runs, {_minutes(total)} of run time; with {workers} worker(s) about "
           f"{_minutes(total / workers)} (if the workers do not slow each other down)")

@@ -15,7 +15,6 @@ with every run (measured: a 125-step cartpole episode is 76 kB, see `write_gif`)
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +23,7 @@ import numpy as np
 from ..envs import make_env
 from ..errors import ConfigError, RunFolderError
 from ..sac import make_agent
-from .runfolder import RunFolder
+from .runfolder import RunFolder, write_atomic
 
 # At most this many frames go into the one palette of a GIF (an even subsample of longer
 # episodes): enough to see every colour a DMC scene has, a bounded cost for 1000-step ones.
@@ -119,14 +118,13 @@ def write_gif(path, frames, step_seconds: float) -> Path:
     stride = gif_stride(step_seconds)
     images = gif_frames(check_frames(frames)[::stride])
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:],
-                       duration=round(stride * step_seconds * 100) * 10, loop=0, optimize=True)
-        os.replace(tmp, path)
+        write_atomic(path, lambda f: images[0].save(f, format="GIF", save_all=True, append_images=images[1:],
+                                                    duration=round(stride * step_seconds * 100) * 10,
+                                                    loop=0, optimize=True))
     except OSError as exc:
-        tmp.unlink(missing_ok=True)
+        path.with_name(path.name + ".tmp").unlink(missing_ok=True)
         raise RunFolderError(f"cannot write the video {path}: {exc.strerror or exc}") from None
     return path
 
