@@ -27,6 +27,7 @@ from ..utils import machine_info, numpy_state, numpy_state_tuple, rng_states, se
 from .video import record_episode, save_episode
 
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
+MEANS = LOSSES + ("entropy", "q", "temperature")  # a train row: their means over its episode's updates
 
 
 class TrainingDiverged(MinivitrlError):
@@ -37,29 +38,15 @@ def evaluate(agent, env, episodes: int, video=None) -> list[float]:
     """Returns of `episodes` episodes with the deterministic (mean) action, centre crop;
     with `video` (a path), the first episode is also written there as a GIF (--video): the
     same episodes either way, so a run with --video is the run without it."""
-    def policy(obs):
-        return agent.act(obs, deterministic=True)
-
     returns = []
     for i in range(episodes):
-        episode = record_episode(env, policy, frames=video is not None and i == 0)
+        episode = record_episode(env, lambda obs: agent.act(obs, deterministic=True),
+                                 frames=video is not None and i == 0)
         if episode.frames is not None:
             save_episode(episode, video)
         returns.append(episode.total)
     return returns
 
-
-def _check_finite(metrics: dict, step: int, run_dir: Path, ckpt_step: int, lr: float) -> None:
-    for name in LOSSES:
-        value = metrics.get(name)
-        if value is not None and not math.isfinite(value):
-            raise TrainingDiverged(f"{name} became {value} at agent step {step}; the last good checkpoint "
-                                   f"(step {ckpt_step}) in {run_dir} is kept: resume it with a lower "
-                                   f"learning rate (python -m minivitrl train --resume --out {run_dir} "
-                                   f"--lr {lr / 2:g}) or check the inputs")
-
-
-# --- the loop ----------------------------------------------------------------------------
 
 def train(cfg: Config | None = None, resume: bool = False, progress: bool = True,
           callback=None) -> Path:
@@ -74,132 +61,170 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
     if not isinstance(cfg, (Config, type(None))):
         raise ConfigTypeError(f"train takes a Config, got {type(cfg).__name__}: build one with "
                               f"mv.make_config(budget, **fields) or mv.Config(**fields)")
-    cfg = (cfg or make_config()).validate()
-    run_dir = Path(cfg.out or Path("runs") / cfg.run_name)
-    folder = RunFolder(run_dir)
-    state = folder.state()
-    ckpt, changes = None, {}
-    if state.name == "foreign":
-        raise RunFolderError(state.detail)
-    if state.name == "done" and not folder.checkpoint_path.exists():
-        raise RunFolderError(f"{run_dir} holds a finished run (last evaluation at step {state.step}) and no "
-                             f"checkpoint.pt (as in results/): there is nothing to continue; choose another --out")
-    if resume and state.name == "new":
-        raise RunFolderError(f"nothing to resume: {run_dir} holds no run")
-    if not resume and state.name in ("resumable", "done"):
-        raise RunFolderError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
-    if state.name in ("resumable", "done"):
-        changes = folder.changes(cfg)
-        ckpt = folder.checkpoint()
+    trainer = Trainer(cfg or make_config(), resume, callback)
+    with trainer.folder.lock():  # released when train returns or raises
+        trainer.load()
+        trainer.write_start()
+        trainer.loop(progress)
+    return trainer.run_dir
 
-    set_seed(cfg.seed)
-    env = make_env(cfg.task, cfg.seed, **cfg.env_kwargs())
-    eval_env = make_env(cfg.task, cfg.seed + 100_000, **cfg.env_kwargs())
-    agent = make_agent(cfg.method, env.observation_shape, env.action_dim, cfg)
-    slots = replay_slots(cfg) if ckpt is None else max(replay_slots(cfg), ckpt["replay"].get("size", 0))
-    buffer = ReplayBuffer.for_env(env, slots)
-    repeat = env.action_repeat
-    step, episode, last_eval, elapsed = 0, 0, 0, 0.0
-    log = MetricsLog(folder.log_path)
-    fresh = ckpt is None
-    with folder.lock():  # released when train returns or raises
-        if not fresh:
-            try:
-                agent.load_state_dict(ckpt["agent"])
-                for name, opt in agent.optimizers().items():
-                    opt.load_state_dict(ckpt["optimizers"][name])
-                    for group in opt.param_groups:  # the config's rates, which a resume may change
-                        group["lr"] = cfg.alpha_lr if name == "alpha" else cfg.lr
-                buffer.load_state_dict(ckpt["replay"])
-                env.set_random_state(numpy_state_tuple(ckpt["env_random"]))
-                eval_env.set_random_state(numpy_state_tuple(ckpt["eval_env_random"]))
-                set_rng_states(ckpt["rng"])
-                step, episode, last_eval, elapsed = ckpt["step"], ckpt["episode"], ckpt["last_eval"], ckpt["elapsed"]
-                offset = ckpt["log_offset"]
-            except (KeyError, RuntimeError, ValueError, TypeError) as exc:
-                raise RunFolderError(f"{folder.checkpoint_path} does not fit this run's config "
-                                     f"({str(exc).strip().splitlines()[0][:120]}); restore it from a copy, "
-                                     f"or start the run again in a new --out") from None
-            ckpt = None
-            log.reopen(offset, step)
 
-        # Inputs known good: now write.
+class Trainer:
+    """One run, as DrQ-v2's Workspace: a method per stage of lesson 05's loop. What a resume
+    needs is in its attributes and `save` writes them all: a resumed run is the uninterrupted one."""
+
+    def __init__(self, cfg: Config, resume: bool, callback=None):
+        self.cfg, self.callback, self.changes, ckpt = cfg, callback, {}, None
+        run_dir = self.run_dir = Path(cfg.out or Path("runs") / cfg.run_name)
+        self.folder = RunFolder(run_dir)
+        state = self.folder.state()
+        if state.name == "foreign":
+            raise RunFolderError(state.detail)
+        if state.name == "done" and not self.folder.checkpoint_path.exists():
+            raise RunFolderError(f"{run_dir} holds a finished run (last evaluation at step {state.step}) and no "
+                                 f"checkpoint.pt (as in results/): there is nothing to continue; choose another --out")
+        if resume and state.name == "new":
+            raise RunFolderError(f"nothing to resume: {run_dir} holds no run")
+        if not resume and state.name in ("resumable", "done"):
+            raise RunFolderError(f"{run_dir} already holds a run; pass --resume to continue it or choose another --out")
+        if state.name in ("resumable", "done"):
+            self.changes, ckpt = self.folder.changes(cfg), self.folder.checkpoint()
+        self.fresh, self._ckpt = ckpt is None, ckpt  # `load` takes it (and frees its replay copy)
+        set_seed(cfg.seed)  # and from here every draw, in this order, is part of the run
+        self.env = make_env(cfg.task, cfg.seed, **cfg.env_kwargs())
+        self.eval_env = make_env(cfg.task, cfg.seed + 100_000, **cfg.env_kwargs())
+        self.agent = make_agent(cfg.method, self.env.observation_shape, self.env.action_dim, cfg)
+        slots = replay_slots(cfg) if ckpt is None else max(replay_slots(cfg), ckpt["replay"].get("size", 0))
+        self.buffer = ReplayBuffer.for_env(self.env, slots)
+        self.log = MetricsLog(self.folder.log_path)
+        self.step = self.episode = self.last_eval = self.ckpt_step = 0
+        self.elapsed = 0.0  # seconds trained by earlier processes: wall_time goes on from them
+
+    def load(self) -> None:
+        """A resume's learning rates are the config's (the advice of TrainingDiverged)."""
+        ckpt, self._ckpt = self._ckpt, None
+        if ckpt is None:
+            return
         try:
-            if fresh or changes:
-                folder.write_config(cfg)
-            if fresh:
-                log.start()
-            folder.add_start({"from_step": step, "device": str(agent.device),
-                              "precision": "bf16" if agent.bf16 else "fp32", "changes": changes,
-                              **machine_info()}, first=fresh)
+            self.agent.load_state_dict(ckpt["agent"])
+            for name, opt in self.agent.optimizers().items():
+                opt.load_state_dict(ckpt["optimizers"][name])
+                for group in opt.param_groups:
+                    group["lr"] = self.cfg.alpha_lr if name == "alpha" else self.cfg.lr
+            self.buffer.load_state_dict(ckpt["replay"])
+            self.env.set_random_state(numpy_state_tuple(ckpt["env_random"]))
+            self.eval_env.set_random_state(numpy_state_tuple(ckpt["eval_env_random"]))
+            set_rng_states(ckpt["rng"])
+            self.step, self.episode, self.last_eval = ckpt["step"], ckpt["episode"], ckpt["last_eval"]
+            self.elapsed, offset = ckpt["elapsed"], ckpt["log_offset"]
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise RunFolderError(f"{self.folder.checkpoint_path} does not fit this run's config "
+                                 f"({str(exc).strip().splitlines()[0][:120]}); restore it from a copy, "
+                                 f"or start the run again in a new --out") from None
+        self.ckpt_step = self.step
+        self.log.reopen(offset, self.step)
+
+    def write_start(self) -> None:
+        """The first writes, once every input is known good (module docstring)."""
+        try:
+            if self.fresh or self.changes:
+                self.folder.write_config(self.cfg)
+            if self.fresh:
+                self.log.start()
+            self.folder.add_start({"from_step": self.step, "device": str(self.agent.device),
+                                   "precision": "bf16" if self.agent.bf16 else "fp32", "changes": self.changes,
+                                   **machine_info()}, first=self.fresh)
         except OSError as exc:
-            raise RunFolderError(f"cannot write the run folder {run_dir}: {exc.strerror or exc}") from None
-        ckpt_step = step
+            raise RunFolderError(f"cannot write the run folder {self.run_dir}: {exc.strerror or exc}") from None
 
-        def checkpoint():
-            nonlocal ckpt_step
-            folder.save_checkpoint({
-                "config": cfg.to_dict(), "agent": agent.state_dict(),
-                "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()},
-                "replay": buffer.state_dict(), "env_random": numpy_state(env.random_state()),
-                "eval_env_random": numpy_state(eval_env.random_state()), "rng": rng_states(),
-                "step": step, "episode": episode, "last_eval": last_eval, "elapsed": elapsed,
-                "log_offset": log.offset()})
-            ckpt_step = step
+    def loop(self, progress: bool) -> None:
+        cfg = self.cfg
+        self.bar = tqdm(total=cfg.steps, initial=self.step, disable=not progress, unit="step",
+                        desc=f"{cfg.method} {cfg.task} s{cfg.seed}")
+        self.t0 = time.perf_counter()
+        if self.fresh:  # the curve starts at the untrained policy
+            self.log_eval()
+            self.save()
+        self.new_episode()
+        while self.step < cfg.steps:
+            if self.act_and_update():
+                self.log_episode()
+                if self.step >= self.last_eval + cfg.eval_every:
+                    self.eval_and_save()
+                self.new_episode()
+        if self.last_eval < self.step:  # the run ended between evaluations
+            self.eval_and_save()
+        self.bar.close()
 
-        def run_eval():
-            nonlocal last_eval
-            returns = evaluate(agent, eval_env, cfg.eval_episodes,
-                               run_dir / "video" / f"eval-{step}.gif" if cfg.video else None)
-            row = {"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
-                   "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
-                   "wall_time": round(elapsed + time.perf_counter() - t0, 2)}
-            log.write(row)
-            if callback is not None:
-                callback(row)
-            last_eval = step
-            bar.set_postfix(eval=f"{np.mean(returns):.0f}", refresh=False)
-            return returns
+    def new_episode(self) -> None:
+        self.obs, _ = self.env.reset()
+        self.ep_reward, self.ep_metrics, self.ep_steps, self.ep_start = 0.0, [], 0, time.perf_counter()
 
-        bar = tqdm(total=cfg.steps, initial=step, disable=not progress, unit="step",
-                   desc=f"{cfg.method} {cfg.task} s{cfg.seed}")
-        t0 = time.perf_counter()
-        if fresh:
-            run_eval()
-            checkpoint()
-        obs, _ = env.reset()
-        ep_reward, ep_metrics, ep_steps, ep_start = 0.0, [], 0, time.perf_counter()
-        while step < cfg.steps:
-            if step < cfg.init_steps:
-                action = np.random.uniform(-1.0, 1.0, env.action_dim).astype(np.float32)
-            else:
-                action = agent.act(obs)
-            next_obs, reward, terminated, truncated, _ = env.step(action)
-            buffer.add(obs, action, reward, next_obs, terminated, truncated)
-            obs, ep_reward, step, ep_steps = next_obs, ep_reward + reward, step + 1, ep_steps + 1
-            if step > cfg.init_steps:
-                metrics = agent.update(buffer.sample(cfg.batch_size, device=agent.device), step)
-                _check_finite(metrics, step, run_dir, ckpt_step, cfg.lr)
-                ep_metrics.append(metrics)
-            bar.update(1)
-            if terminated or truncated:
-                episode += 1
-                now = time.perf_counter()
-                row = {k: float(np.mean([m[k] for m in ep_metrics if k in m]))
-                       for k in ("critic_loss", "actor_loss", "alpha_loss", "aux_loss", "entropy",
-                                 "q", "temperature") if any(k in m for m in ep_metrics)}
-                log.write({"kind": "train", "step": step, "frame": step * repeat, "episode": episode,
-                           "episode_reward": ep_reward, "wall_time": round(elapsed + now - t0, 2),
-                           "steps_per_sec": round(ep_steps / (now - ep_start), 2), **row})
-                if step >= last_eval + cfg.eval_every:
-                    run_eval()
-                    elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
-                    checkpoint()
-                obs, _ = env.reset()
-                ep_reward, ep_metrics, ep_steps, ep_start = 0.0, [], 0, time.perf_counter()
-        if last_eval < step:  # the run ended between evaluations
-            run_eval()
-            elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
-            checkpoint()
-        bar.close()
-    return run_dir
+    def act_and_update(self) -> bool:
+        """One agent step; True if it ended the episode. Random actions for the first
+        init_steps fill the replay (the paper's Table II), then one update per step."""
+        cfg, agent = self.cfg, self.agent
+        if self.step < cfg.init_steps:
+            action = np.random.uniform(-1.0, 1.0, self.env.action_dim).astype(np.float32)
+        else:
+            action = agent.act(self.obs)
+        next_obs, reward, terminated, truncated, _ = self.env.step(action)
+        self.buffer.add(self.obs, action, reward, next_obs, terminated, truncated)
+        self.obs, self.ep_reward, self.ep_steps = next_obs, self.ep_reward + reward, self.ep_steps + 1
+        self.step += 1
+        if self.step > cfg.init_steps:
+            metrics = agent.update(self.buffer.sample(cfg.batch_size, device=agent.device), self.step)
+            self.check_finite(metrics)
+            self.ep_metrics.append(metrics)
+        self.bar.update(1)
+        return terminated or truncated
+
+    def check_finite(self, metrics: dict) -> None:
+        for name in LOSSES:
+            value = metrics.get(name)
+            if value is not None and not math.isfinite(value):
+                raise TrainingDiverged(f"{name} became {value} at agent step {self.step}; the last good "
+                                       f"checkpoint (step {self.ckpt_step}) in {self.run_dir} is kept: resume it "
+                                       f"with a lower learning rate (python -m minivitrl train --resume --out "
+                                       f"{self.run_dir} --lr {self.cfg.lr / 2:g}) or check the inputs")
+
+    def log_episode(self) -> None:
+        self.episode += 1
+        now, ms = time.perf_counter(), self.ep_metrics
+        self.log.write({"kind": "train", "step": self.step, "frame": self.step * self.env.action_repeat,
+                        "episode": self.episode, "episode_reward": self.ep_reward,
+                        "wall_time": round(self.elapsed + now - self.t0, 2),
+                        "steps_per_sec": round(self.ep_steps / (now - self.ep_start), 2),
+                        **{k: float(np.mean([m[k] for m in ms if k in m])) for k in MEANS
+                           if any(k in m for m in ms)}})
+
+    def log_eval(self) -> None:
+        returns = evaluate(self.agent, self.eval_env, self.cfg.eval_episodes,
+                           self.run_dir / "video" / f"eval-{self.step}.gif" if self.cfg.video else None)
+        row = {"kind": "eval", "step": self.step, "frame": self.step * self.env.action_repeat,
+               "episode": self.episode, "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
+               "wall_time": round(self.elapsed + time.perf_counter() - self.t0, 2)}
+        self.log.write(row)
+        if self.callback is not None:
+            self.callback(row)
+        self.last_eval = self.step
+        self.bar.set_postfix(eval=f"{np.mean(returns):.0f}", refresh=False)
+
+    def eval_and_save(self) -> None:
+        """A checkpoint follows each evaluation, and its elapsed includes it (wall_time goes on)."""
+        self.log_eval()
+        self.elapsed, self.t0 = self.elapsed + time.perf_counter() - self.t0, time.perf_counter()
+        self.save()
+
+    def save(self) -> None:
+        """All a resume needs to go on bit for bit: weights, optimizer moments, replay, every
+        RNG, counters, and the log's length (rows a crashed run wrote after it are dropped)."""
+        agent = self.agent
+        self.folder.save_checkpoint({
+            "config": self.cfg.to_dict(), "agent": agent.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in agent.optimizers().items()},
+            "replay": self.buffer.state_dict(), "env_random": numpy_state(self.env.random_state()),
+            "eval_env_random": numpy_state(self.eval_env.random_state()), "rng": rng_states(),
+            "step": self.step, "episode": self.episode, "last_eval": self.last_eval, "elapsed": self.elapsed,
+            "log_offset": self.log.offset()})
+        self.ckpt_step = self.step
