@@ -12,7 +12,9 @@ import hashlib
 import importlib
 import json
 import math
+import os
 import shutil
+import signal
 
 import pytest
 import torch
@@ -215,6 +217,27 @@ def test_resumed_log_equals_the_uninterrupted_log(runs):
     assert ckpt["step"] == ref["step"] == 250
     for k, v in ref["agent"].items():
         assert torch.equal(v, ckpt["agent"][k]), k
+
+
+def test_sigusr1_checkpoints_at_the_episode_end_and_the_resumed_run_is_the_uninterrupted_one(tmp_path):
+    # Evaluations only at 0 and 250: a checkpoint at 125 can come only from the signal.
+    cfg = dict(SMALL, eval_every=1000)
+    a = run(make_config("smoke", out=str(tmp_path / "a"), **cfg), Recorder())
+
+    def ask(row):  # sent during the step-0 evaluation, i.e. in the middle of the run
+        if row["step"] == 0:
+            os.kill(os.getpid(), signal.SIGUSR1)
+
+    cfg_b = make_config("smoke", out=str(tmp_path / "b"), **cfg)
+    with pytest.MonkeyPatch.context() as mp:
+        Recorder(crash_at=140).install(mp)
+        with pytest.raises(RuntimeError, match="simulated crash"):
+            train(cfg_b, progress=False, callback=ask)
+    assert torch.load(tmp_path / "b" / "checkpoint.pt", weights_only=True)["step"] == 125
+    assert not train_mod.CHECKPOINT_ASKED.is_set()  # asked once, saved once
+    b = run(cfg_b, Recorder(), resume=True)
+    assert strip_timing(read_rows(a)) == strip_timing(read_rows(b))
+    assert [r["kind"] for r in read_rows(b)] == ["eval", "train", "train", "eval"]
 
 
 def test_resuming_a_finished_run_changes_nothing(runs, tmp_path):

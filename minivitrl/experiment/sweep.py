@@ -25,6 +25,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import traceback
 from pathlib import Path
@@ -40,7 +41,7 @@ from ..methods import PAPER_METHODS, check_method, uses_pixels
 from ..replay import ReplayBuffer
 from ..sac import make_agent
 from .runfolder import RunFolder, read_json, write_atomic
-from .train import train
+from .train import CHECKPOINT_ASKED, train
 
 RAY_CONNECT_TIMEOUT_S = 10  # a --address nothing answers at fails after this, not after Ray's minutes of retries
 RESULT_FILES = ("config.json", "metrics.csv", "machine.jsonl", "error.txt")
@@ -80,6 +81,7 @@ def run_one(cfg_dict: dict, threads: int, log: str | None = None) -> dict:
     if state == "foreign":
         return {"error": f"left alone: {detail}", "files": {}}
     if log:  # a spawned worker: its output goes to the run's sweep.log, not the sweep's bar
+        signal.signal(signal.SIGUSR1, lambda *_: CHECKPOINT_ASKED.set())  # before the slow start
         _die_with_parent()
         Path(log).parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)
@@ -90,7 +92,7 @@ def run_one(cfg_dict: dict, threads: int, log: str | None = None) -> dict:
     error = None
     try:
         if state != "done":
-            train(cfg.validate(), resume=state == "resumable", progress=False)
+            train(cfg, resume=state == "resumable", progress=False)
     except Exception as exc:  # recorded, so the other runs go on
         error = f"{type(exc).__name__}: {exc}"
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -152,8 +154,13 @@ class _Tracker:
 
 
 def _launch_local(todo, tracker, workers: int, threads: int) -> None:
+    """Runs in spawned processes, `workers` at a time. SIGUSR1 to the sweep is passed on to
+    them: each writes a checkpoint at its episode's end and goes on (train.py)."""
     ctx = mp.get_context("spawn")
     pending, running = list(todo), {}
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGUSR1, lambda *_: [os.kill(p.pid, signal.SIGUSR1)
+                                                  for _, p in running.values() if p.is_alive()])
     try:
         while pending or running:
             while pending and len(running) < workers:

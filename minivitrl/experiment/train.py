@@ -6,11 +6,17 @@ resumable, done, foreign). Nothing is written until the config is validated, the
 state allows the run and env, buffer and agent are built; a run holds the folder's lock while
 it writes, so a second writer is refused. A resume may change RESUMABLE_FIELDS (each change is
 recorded in machine.jsonl and config.json) and refuses any other change. With --video,
-video/eval-{step}.gif holds each evaluation's first episode (video.py).
+video/eval-{step}.gif holds each evaluation's first episode (video.py). SIGUSR1 asks for a
+checkpoint at the end of the current episode (`kill -USR1 PID`, or to a sweep, which passes it
+on): a run about to be stopped, e.g. at the end of a machine's session, then resumes from
+there instead of from its last evaluation. A checkpoint at an episode's end is the state the
+loop would carry on from, so the resumed run is the uninterrupted one.
 """
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -21,13 +27,16 @@ from ..config import Config, make_config, replay_slots
 from ..envs import make_env
 from ..errors import ConfigTypeError, MinivitrlError, RunFolderError
 from ..replay import ReplayBuffer
-from .runfolder import MetricsLog, RunFolder
 from ..sac import make_agent
 from ..utils import machine_info, numpy_state, numpy_state_tuple, rng_states, set_rng_states, set_seed
+from .runfolder import MetricsLog, RunFolder
 from .video import record_episode, save_episode
 
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
 MEANS = LOSSES + ("entropy", "q", "temperature")  # a train row: their means over its episode's updates
+
+
+CHECKPOINT_ASKED = threading.Event()  # set by SIGUSR1; the loop saves at the next episode end
 
 
 class TrainingDiverged(MinivitrlError):
@@ -62,6 +71,8 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         raise ConfigTypeError(f"train takes a Config, got {type(cfg).__name__}: build one with "
                               f"mv.make_config(budget, **fields) or mv.Config(**fields)")
     trainer = Trainer(cfg or make_config(), resume, callback)
+    if threading.current_thread() is threading.main_thread():  # signals reach only the main thread
+        signal.signal(signal.SIGUSR1, lambda *_: CHECKPOINT_ASKED.set())
     with trainer.folder.lock():  # released when train returns or raises
         trainer.load()
         trainer.write_start()
@@ -151,6 +162,11 @@ class Trainer:
                 self.log_episode()
                 if self.step >= self.last_eval + cfg.eval_every:
                     self.eval_and_save()
+                elif CHECKPOINT_ASKED.is_set():
+                    self.elapsed, self.t0 = self.elapsed + time.perf_counter() - self.t0, time.perf_counter()
+                    self.save()
+                    self.bar.write(f"checkpoint at step {self.step} (SIGUSR1)")
+                CHECKPOINT_ASKED.clear()
                 self.new_episode()
         if self.last_eval < self.step:  # the run ended between evaluations
             self.eval_and_save()
