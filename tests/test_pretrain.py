@@ -153,9 +153,8 @@ def test_mismatched_keys_raise_naming_them(pretrained):
     wrong = {**trunk, "pos_embed": torch.zeros(1, 10, 32)}
     with pytest.raises(ConfigError, match=r"pos_embed has shape \(1, 10, 32\), the encoder's \(1, 9, 32\)"):
         pt.load_encoder_weights(encoder, wrong)
-    with pytest.raises(ConfigError, match=r"another ViT: vit_dim 32 \(run: 64\)"):
-        mv.make_agent("vit", (9, 40, 40), 1, make_config("smoke", **{**TINY, "vit_dim": 64, "vit_heads": 2,
-                                                                     "init_encoder": str(pretrained)}))
+    with pytest.raises(ConfigError, match=r"another ViT: vit_dim 32 \(run: 64\)"):  # what train hands make_agent
+        pt.pretrained_trunk(make_config("smoke", **{**TINY, "vit_dim": 64, "vit_heads": 2, "init_encoder": str(pretrained)}))
 
 
 def _updates(agent, n=6):
@@ -173,7 +172,7 @@ def _updates(agent, n=6):
 @pytest.mark.parametrize("method", ["vit", "vit-mae"])
 def test_frozen_trunk_gets_no_step_and_its_target_stays_equal_while_heads_learn(pretrained, method):
     cfg = make_config("smoke", **{**TINY, "method": method, "init_encoder": str(pretrained), "encoder_mode": "frozen"})
-    agent = mv.make_agent(method, (9, 40, 40), 1, cfg)
+    agent = mv.make_agent(method, (9, 40, 40), 1, cfg, trunk=pt.pretrained_trunk(cfg))  # as train builds it
     saved = pt.read_encoder(pretrained)["trunk"]
     owned = {id(p) for opt in agent.optimizers().values() for g in opt.param_groups for p in g["params"]}
     trunk = [p for n, p in agent.encoder.named_parameters() if not n.startswith(("fc.", "ln."))]
@@ -194,7 +193,7 @@ def test_frozen_trunk_gets_no_step_and_its_target_stays_equal_while_heads_learn(
 def test_fine_tuned_trunk_starts_pretrained_learns_and_its_projection_starts_fresh(pretrained):
     cfg = make_config("smoke", **{**TINY, "init_encoder": str(pretrained)})
     torch.manual_seed(5)
-    agent = mv.make_agent("vit", (9, 40, 40), 1, cfg)
+    agent = mv.make_agent("vit", (9, 40, 40), 1, cfg, trunk=pt.pretrained_trunk(cfg))
     torch.manual_seed(5)
     scratch = mv.make_agent("vit", (9, 40, 40), 1, make_config("smoke", **TINY))
     saved = pt.read_encoder(pretrained)["trunk"]

@@ -69,7 +69,7 @@ def seeded_cache(build):
 @seeded_cache
 def _built(name: str):
     from ..config import make_config
-    from ..methods import make_agent
+    from ..sac import make_agent
 
     obs_shape = (5,) if name == "sac-state" else (9, 100, 100)
     return make_agent(name, obs_shape, 2, make_config("smoke", method=name, hidden_dim=64, device="cpu",

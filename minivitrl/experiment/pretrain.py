@@ -14,7 +14,7 @@ Only the trunk is saved and loaded: patch embedding, positional embedding, mask 
 blocks, final norm. The projection `fc`/`ln` (the critic's head) is never trained by MAE,
 so the RL run starts it fresh, as it does the actor's projection.
 
-`train --init-encoder DIR` starts an RL run from such a trunk (`pretrained_trunk`); with
+`train --init-encoder DIR` starts an RL run from such a trunk (`runfolder.pretrained_trunk`); with
 `--encoder-mode frozen` the trunk never moves: it gets no gradient and no optimiser owns it,
 and its EMA target, a copy of the same weights, stays equal to it (the EMA of a constant).
 """
@@ -35,39 +35,9 @@ from ..errors import ConfigError, RunFolderError
 from ..sac import adam, make_encoder
 from ..utils import set_seed
 from .frames import make_frames
+from .runfolder import ENCODER_FIELDS, ENCODER_FORMAT, pretrained_trunk, read_encoder  # noqa: F401  (lesson 10 reads them here)
 
-ENCODER_FORMAT = "minivitrl-encoder-1"
-# The fields a pre-trained trunk must agree on with the run that loads it, and the decoder's.
-ENCODER_FIELDS = ("frame_stack", "crop_size", "patch_size", "vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim")
-MAE_FIELDS = ("mae_mask_ratio", "mae_decoder_dim", "mae_decoder_depth", "mae_decoder_heads")
-
-
-def read_encoder(folder) -> dict:
-    """The contents of FOLDER/encoder.pt, checked for its format; a weights-only load."""
-    path = Path(folder) / "encoder.pt"
-    if not path.is_file():
-        raise RunFolderError(f"no pre-trained encoder: {path} does not exist (write one with "
-                             f"python -m minivitrl pretrain --out {folder})")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
-        raise RunFolderError(f"{path} is not a readable pre-trained encoder ({type(exc).__name__})") from None
-    if not isinstance(data, dict) or data.get("format") != ENCODER_FORMAT:
-        raise RunFolderError(f"{path} is not a minivitrl pre-trained encoder (format {ENCODER_FORMAT} expected)")
-    return data
-
-
-def pretrained_trunk(cfg: Config) -> dict | None:
-    """The trunk `train` hands to `make_agent` for `cfg.init_encoder` (None without one); its
-    ViT fields must equal the run's, or the weights would not mean what the run's layers do."""
-    if not cfg.init_encoder:
-        return None
-    data = read_encoder(cfg.init_encoder)
-    differ = [f"{k} {data['config'][k]} (run: {getattr(cfg, k)})" for k in ENCODER_FIELDS
-              if data["config"].get(k) != getattr(cfg, k)]
-    if differ:
-        raise ConfigError(f"{cfg.init_encoder} was pre-trained with another ViT: {'; '.join(differ)}")
-    return data["trunk"]
+MAE_FIELDS = ("mae_mask_ratio", "mae_decoder_dim", "mae_decoder_depth", "mae_decoder_heads")  # and the decoder's
 
 
 def _positive(**values) -> None:

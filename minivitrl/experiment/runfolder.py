@@ -37,7 +37,7 @@ from typing import NamedTuple
 import torch
 
 from ..config import RESUMABLE_FIELDS, Config
-from ..errors import MinivitrlError, RunFolderError
+from ..errors import ConfigError, MinivitrlError, RunFolderError
 
 COLUMNS = ["kind", "step", "frame", "episode", "episode_reward", "eval_mean", "eval_std",
            "critic_loss", "actor_loss", "alpha_loss", "aux_loss", "entropy", "q",
@@ -349,3 +349,37 @@ class MetricsLog:
 
     def offset(self) -> int:
         return self.path.stat().st_size
+
+
+# A `pretrain` folder's encoder.pt (pretrain.py writes it): the format tag, and the fields a
+# pre-trained trunk must agree on with the run that loads it.
+ENCODER_FORMAT = "minivitrl-encoder-1"
+ENCODER_FIELDS = ("frame_stack", "crop_size", "patch_size", "vit_dim", "vit_depth", "vit_heads", "vit_mlp_dim")
+
+
+def read_encoder(folder) -> dict:
+    """The contents of FOLDER/encoder.pt, checked for its format; a weights-only load."""
+    path = Path(folder) / "encoder.pt"
+    if not path.is_file():
+        raise RunFolderError(f"no pre-trained encoder: {path} does not exist (write one with "
+                             f"python -m minivitrl pretrain --out {folder})")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file is the same user error
+        raise RunFolderError(f"{path} is not a readable pre-trained encoder ({type(exc).__name__})") from None
+    if not isinstance(data, dict) or data.get("format") != ENCODER_FORMAT:
+        raise RunFolderError(f"{path} is not a minivitrl pre-trained encoder (format {ENCODER_FORMAT} expected)")
+    return data
+
+
+def pretrained_trunk(cfg: Config) -> dict | None:
+    """The trunk `train` hands to `make_agent` for `cfg.init_encoder` (None without one); its
+    ViT fields must equal the run's, or the weights would not mean what the run's layers do."""
+    if not cfg.init_encoder:
+        return None
+    data = read_encoder(cfg.init_encoder)
+    differ = [f"{k} {data['config'][k]} (run: {getattr(cfg, k)})" for k in ENCODER_FIELDS
+              if data["config"].get(k) != getattr(cfg, k)]
+    if differ:
+        raise ConfigError(f"{cfg.init_encoder} was pre-trained with another ViT: {'; '.join(differ)}")
+    return data["trunk"]

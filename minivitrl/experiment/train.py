@@ -29,7 +29,7 @@ from ..errors import ConfigTypeError, MinivitrlError, RunFolderError
 from ..replay import ReplayBuffer
 from ..sac import make_agent
 from ..utils import machine_info, numpy_state, numpy_state_tuple, rng_states, set_rng_states, set_seed
-from .runfolder import MetricsLog, RunFolder
+from .runfolder import MetricsLog, RunFolder, pretrained_trunk
 from .video import record_episode, save_episode
 
 LOSSES = ("critic_loss", "actor_loss", "alpha_loss", "aux_loss")
@@ -104,7 +104,8 @@ class Trainer:
         set_seed(cfg.seed)  # and from here every draw, in this order, is part of the run
         self.env = make_env(cfg.task, cfg.seed, **cfg.env_kwargs())
         self.eval_env = make_env(cfg.task, cfg.seed + 100_000, **cfg.env_kwargs())
-        self.agent = make_agent(cfg.method, self.env.observation_shape, self.env.action_dim, cfg)
+        self.agent = make_agent(cfg.method, self.env.observation_shape, self.env.action_dim, cfg,
+                                trunk=pretrained_trunk(cfg))  # lesson 10: --init-encoder
         slots = replay_slots(cfg) if ckpt is None else max(replay_slots(cfg), ckpt["replay"].get("size", 0))
         self.buffer = ReplayBuffer.for_env(self.env, slots)
         self.log = MetricsLog(self.folder.log_path)
