@@ -32,7 +32,7 @@ BUDGETS: dict[str, dict] = {
     # a minute or two: CI and `make test`
     "smoke": dict(steps=200, init_steps=100, eval_every=100, eval_episodes=1,
                   batch_size=32, replay_capacity=10_000),
-    # at most 15 minutes for RAD on a 2-core CPU: a real, short learning curve (batch 64: on
+    # about 22 minutes for RAD on 2 idle AVX2-only cores: a real, short learning curve (batch 64: on
     # a CPU without AVX-512 an update at 128 costs 2.2x one at 64)
     "lesson": dict(steps=3_000, init_steps=1_000, eval_every=500, eval_episodes=5,
                    batch_size=64, replay_capacity=100_000),
