@@ -22,6 +22,7 @@ from .experiment.train import train
 from .experiment.video import watch
 from .learner.bench import add_bench_parser
 
+
 class _Parser(argparse.ArgumentParser):
     """argparse with a usage error as one line instead of the whole usage text first."""
 
