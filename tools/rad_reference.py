@@ -54,10 +54,10 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from minivitrl.learner.bench import machine_info  # noqa: E402
 from minivitrl.config import make_config  # noqa: E402
 from minivitrl.envs import make_env  # noqa: E402
 from minivitrl.experiment.runfolder import COLUMNS  # noqa: E402
+from minivitrl.utils import machine_info  # noqa: E402
 
 FORMAT = "minivitrl-rad-reference-1"
 LOSS_KEYS = {"train_critic/loss": "critic_loss", "train_actor/loss": "actor_loss",
