@@ -5,6 +5,7 @@ The end-to-end runs use sac-state at the smoke budget (states: seconds, not minu
 import dataclasses
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -273,6 +274,32 @@ def test_a_killed_sweep_takes_its_worker_with_it(tmp_path):
     while time.time() < deadline and any(_alive(p) for p in workers):
         time.sleep(0.1)
     assert not any(_alive(p) for p in workers), "the worker outlived the sweep"
+
+
+def test_sigusr1_to_a_sweep_reaches_its_worker_which_checkpoints_and_goes_on(tmp_path):
+    """What a machine whose session is ending needs: the running run saves at its episode's
+    end (sac-state: a 125-step episode in a second), then trains on. Evaluations only at 0."""
+    sweep_proc = subprocess.Popen(
+        [sys.executable, "-m", "minivitrl", "sweep", "--methods", "sac-state", "--tasks", TASK, "--seeds", "1",
+         "--budget", "smoke", "--steps", "100000", "--eval-every", "100000", "--threads", "1", "--out", "sw",
+         "--no-progress"], cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    run = RunFolder(tmp_path / "sw" / f"{TASK}-sac-state-s1")
+    try:
+        deadline = time.time() + 300
+        while time.time() < deadline and run.last_step() < 125:  # the worker trains, past its handler
+            time.sleep(0.2)
+        assert run.last_step() >= 125, "the sweep's worker never started"
+        sweep_proc.send_signal(signal.SIGUSR1)
+        while time.time() < deadline and "(SIGUSR1)" not in (run.path / "sweep.log").read_text():
+            time.sleep(0.2)
+        saved = run.checkpoint(mmap=True)["step"]
+        assert saved >= 125 and saved % 125 == 0  # an episode's end, not the step-0 checkpoint
+        while time.time() < deadline and run.last_step() <= saved:
+            time.sleep(0.2)
+        assert run.last_step() > saved and sweep_proc.poll() is None  # and it went on
+    finally:
+        sweep_proc.kill()
+        sweep_proc.wait()
 
 
 def test_a_finished_run_without_its_checkpoint_is_done_and_not_continued(tmp_path):

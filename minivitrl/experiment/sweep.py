@@ -158,9 +158,9 @@ def _launch_local(todo, tracker, workers: int, threads: int) -> None:
     them: each writes a checkpoint at its episode's end and goes on (train.py)."""
     ctx = mp.get_context("spawn")
     pending, running = list(todo), {}
-    if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGUSR1, lambda *_: [os.kill(p.pid, signal.SIGUSR1)
-                                                  for _, p in running.values() if p.is_alive()])
+    main = threading.current_thread() is threading.main_thread()
+    previous = main and signal.signal(signal.SIGUSR1, lambda *_: [os.kill(p.pid, signal.SIGUSR1)
+                                                                 for _, p in running.values() if p.is_alive()])
     try:
         while pending or running:
             while pending and len(running) < workers:
@@ -182,6 +182,9 @@ def _launch_local(todo, tracker, workers: int, threads: int) -> None:
             p.join()
             tracker.set(name, "left", "interrupted; run the sweep again to resume")
         raise
+    finally:
+        if main:
+            signal.signal(signal.SIGUSR1, previous)
 
 
 def _connect_ray(address: str | None):
