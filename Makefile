@@ -21,9 +21,13 @@ $(VENV)/.installed: pyproject.toml
 
 # The main job: RAD on cartpole-swingup at the `lesson` budget (about 22 min on 2 idle AVX2 cores) ->
 # runs/demo/{metrics.csv,curve.png}; `make demo BUDGET=cpu-10k` is the longer run of results/cpu-10k
+# What runs/demo holds is RunFolder's to say (new, restartable, resumable, done, foreign):
+# a run there is continued, anything else started (a foreign folder is refused by train).
 demo: setup
-	if [ -f runs/demo/checkpoint.pt ]; then $(PY) -m minivitrl train --resume --out runs/demo; \
-	else $(PY) -m minivitrl train --task cartpole-swingup --method rad --seed 1 --budget $(BUDGET) --out runs/demo; fi
+	case "$$($(PY) -c 'import minivitrl as mv; print(mv.RunFolder("runs/demo").state().name)')" in \
+	resumable|done) $(PY) -m minivitrl train --resume --out runs/demo;; \
+	*) $(PY) -m minivitrl train --task cartpole-swingup --method rad --seed 1 --budget $(BUDGET) --out runs/demo;; \
+	esac
 	$(PY) -m minivitrl plot runs/demo --reference $(wildcard $(REFERENCE)/cartpole-swingup-rad-s*) --out runs/demo/curve.png
 
 test: setup

@@ -1,5 +1,5 @@
 """kill -9 at every moment of a run (issue 10): the folder is always restartable or resumable,
-`make demo`'s rule (resume if checkpoint.pt exists, else train) always recovers, and the
+`make demo`'s rule (resume a resumable or done run folder, else train) always recovers, and the
 recovered run is the uninterrupted one, row for row and weight for weight.
 
 Each killed process is `python -m minivitrl train` with one function wrapped to SIGKILL the
@@ -101,8 +101,8 @@ def resume(out, *extra):
 
 
 def demo_rule(out):
-    """What `make demo` runs: resume when there is a checkpoint, else (re)start."""
-    return resume(out) if (out / "checkpoint.pt").exists() else start(out)
+    """What `make demo` runs: resume what RunFolder calls resumable or done, else (re)start."""
+    return resume(out) if RunFolder(out).state().name in ("resumable", "done") else start(out)
 
 
 def killed(tmp, moment, argv):
