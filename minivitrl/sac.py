@@ -281,13 +281,14 @@ def make_encoder(method: str, cfg: Config, obs_shape) -> tuple[nn.Module, nn.Mod
         return IdentityEncoder(obs_shape[0]), None
     vit = ViTEncoder(obs_shape[0], cfg.crop_size, cfg.patch_size, cfg.vit_dim, cfg.vit_depth,
                      cfg.vit_heads, cfg.vit_mlp_dim, cfg.feature_dim)
-    aux = {None: None,
-           "mae": lambda: MAE(vit.num_patches, cfg.patch_size, obs_shape[0], cfg.vit_dim, cfg.mae_mask_ratio,
-                              cfg.mae_decoder_dim, cfg.mae_decoder_depth, cfg.mae_decoder_heads),
-           "data2vec": lambda: Data2Vec(cfg.vit_dim, cfg.d2v_mask_ratio, cfg.d2v_top_k, cfg.d2v_beta, cfg.d2v_target),
-           "contrastive": lambda: Contrastive(cfg.vit_dim, vit.num_patches, cfg.feature_dim,
-                                              cfg.contrastive_batch, cfg.crop_size)}[recipe.aux]
-    return vit, aux and aux()
+    if recipe.aux == "mae":
+        return vit, MAE(vit.num_patches, cfg.patch_size, obs_shape[0], cfg.vit_dim, cfg.mae_mask_ratio,
+                        cfg.mae_decoder_dim, cfg.mae_decoder_depth, cfg.mae_decoder_heads)
+    if recipe.aux == "data2vec":
+        return vit, Data2Vec(cfg.vit_dim, cfg.d2v_mask_ratio, cfg.d2v_top_k, cfg.d2v_beta, cfg.d2v_target)
+    if recipe.aux == "contrastive":
+        return vit, Contrastive(cfg.vit_dim, vit.num_patches, cfg.feature_dim, cfg.contrastive_batch, cfg.crop_size)
+    return vit, None
 
 
 def make_agent(method: str, obs_shape, action_dim: int, cfg: Config | None = None,
@@ -296,7 +297,7 @@ def make_agent(method: str, obs_shape, action_dim: int, cfg: Config | None = Non
     `cfg`'s hyperparameters (a Config of another method is taken as one of `method`).
     `trunk`: pre-trained encoder weights to start from (lesson 10), frozen if
     `cfg.encoder_mode` is frozen. Raises ConfigError for a bad method or action_dim."""
-    cfg = cfg.replace(method=method) if cfg is not None else Config(method=method)
+    cfg = Config(method=method) if cfg is None else cfg if cfg.method == method else cfg.replace(method=method)
     check_action_dim(action_dim)
     encoder, aux = make_encoder(method, cfg, obs_shape)
     if trunk is not None:

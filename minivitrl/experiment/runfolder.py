@@ -154,7 +154,7 @@ class RunFolder:
                                  f"field(s) {', '.join(unknown)}; missing field(s) "
                                  f"{', '.join(sorted(names - set(data))) or 'none'}")
         try:
-            return Config(**data).validate()
+            return Config(**data)
         except MinivitrlError as exc:
             raise RunFolderError(f"{self.config_path}: {exc}") from None
 

@@ -41,7 +41,7 @@ from ..methods import PAPER_METHODS, check_method, uses_pixels
 from ..replay import ReplayBuffer
 from ..sac import make_agent
 from .runfolder import RunFolder, read_json, write_atomic
-from .train import CHECKPOINT_ASKED, train
+from .train import listen_for_checkpoint_requests, train
 
 RAY_CONNECT_TIMEOUT_S = 10  # a --address nothing answers at fails after this, not after Ray's minutes of retries
 RESULT_FILES = ("config.json", "metrics.csv", "machine.jsonl", "error.txt")
@@ -81,7 +81,7 @@ def run_one(cfg_dict: dict, threads: int, log: str | None = None) -> dict:
     if state == "foreign":
         return {"error": f"left alone: {detail}", "files": {}}
     if log:  # a spawned worker: its output goes to the run's sweep.log, not the sweep's bar
-        signal.signal(signal.SIGUSR1, lambda *_: CHECKPOINT_ASKED.set())  # before the slow start
+        listen_for_checkpoint_requests()  # before the slow start, not only once train runs
         _die_with_parent()
         Path(log).parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_APPEND)

@@ -39,6 +39,12 @@ MEANS = LOSSES + ("entropy", "q", "temperature")  # a train row: their means ove
 CHECKPOINT_ASKED = threading.Event()  # set by SIGUSR1; the loop saves at the next episode end
 
 
+def listen_for_checkpoint_requests() -> None:
+    """SIGUSR1 sets CHECKPOINT_ASKED (signals reach only the main thread, so elsewhere: nothing)."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGUSR1, lambda *_: CHECKPOINT_ASKED.set())
+
+
 class TrainingDiverged(MinivitrlError):
     """A loss became NaN or infinite; the last good checkpoint is left as it was."""
 
@@ -71,8 +77,7 @@ def train(cfg: Config | None = None, resume: bool = False, progress: bool = True
         raise ConfigTypeError(f"train takes a Config, got {type(cfg).__name__}: build one with "
                               f"mv.make_config(budget, **fields) or mv.Config(**fields)")
     trainer = Trainer(cfg or make_config(), resume, callback)
-    if threading.current_thread() is threading.main_thread():  # signals reach only the main thread
-        signal.signal(signal.SIGUSR1, lambda *_: CHECKPOINT_ASKED.set())
+    listen_for_checkpoint_requests()
     with trainer.folder.lock():  # released when train returns or raises
         trainer.load()
         trainer.write_start()
@@ -164,8 +169,7 @@ class Trainer:
                 if self.step >= self.last_eval + cfg.eval_every:
                     self.eval_and_save()
                 elif CHECKPOINT_ASKED.is_set():
-                    self.elapsed, self.t0 = self.elapsed + time.perf_counter() - self.t0, time.perf_counter()
-                    self.save()
+                    self.checkpoint()
                     self.bar.write(f"checkpoint at step {self.step} (SIGUSR1)")
                 CHECKPOINT_ASKED.clear()
                 self.new_episode()
@@ -230,6 +234,10 @@ class Trainer:
     def eval_and_save(self) -> None:
         """A checkpoint follows each evaluation, and its elapsed includes it (wall_time goes on)."""
         self.log_eval()
+        self.checkpoint()
+
+    def checkpoint(self) -> None:
+        """`save`, with elapsed up to now (so wall_time goes on from it after a resume)."""
         self.elapsed, self.t0 = self.elapsed + time.perf_counter() - self.t0, time.perf_counter()
         self.save()
 
