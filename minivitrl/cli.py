@@ -7,10 +7,9 @@ unknown MUJOCO_GL), caught once in `main`. Anything else is a bug and keeps its 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 
-from .config import BUDGETS, RESUMABLE_FIELDS, Config, add_config_flags, make_config
+from .config import BUDGETS, RESUMABLE_FIELDS, add_config_flags, config_overrides, make_config
 from .envs import ACTION_REPEAT, valid_tasks
 from .errors import ConfigError, MinivitrlError
 from .experiment.pretrain import add_pretrain_parser
@@ -42,8 +41,7 @@ def _train_parser(sub) -> None:
 
 
 def _train(args) -> int:
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
-             if getattr(args, f.name) is not None}
+    given = config_overrides(args, given_only=True)
     if args.resume:
         if not args.out:
             raise ConfigError("--resume needs --out RUN_DIR, the run to continue")

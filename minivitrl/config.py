@@ -159,10 +159,6 @@ class Config:
                               f"{FASTEST_STEPS_PER_S:,} agent steps per second; valid: at most {MAX_STEPS:,}")
         self._check_together(METHODS[self.method].pixels)
 
-    def validate(self) -> "Config":
-        """The checks ran when this Config was made (it cannot change since); returns self."""
-        return self
-
     def _check_type(self, name: str, kind: str) -> None:
         value = getattr(self, name)
         ok = (isinstance(value, int) and not isinstance(value, bool) if kind == "int" else
@@ -344,6 +340,8 @@ def add_config_flags(parser: argparse.ArgumentParser, exclude=()) -> None:
             parser.add_argument(flag, dest=f.name, type=_TYPES[f.type], default=None, help=f"default: {default}")
 
 
-def config_overrides(args, exclude=()) -> dict:
-    """The Config fields of parsed `args` (None = not given), but `exclude`."""
-    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config) if f.name not in exclude}
+def config_overrides(args, exclude=(), given_only=False) -> dict:
+    """The Config fields of parsed `args` (None = not given), but `exclude`; only those given
+    on the command line when `given_only`."""
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Config)
+            if f.name not in exclude and not (given_only and getattr(args, f.name) is None)}

@@ -339,8 +339,8 @@ API_CASES = [  # (id, call(tmp), error type, words)
     ("make_config-budget", lambda t: mv.make_config("huge"), ConfigError, ["'huge'", "smoke"]),
     ("make_config-repeat", lambda t: mv.make_config("cpu-100k", action_repeat=-2), ConfigError, ["action_repeat", "-2"]),
     ("Config-field", lambda t: mv.Config(foo=1), ConfigTypeError, ["unknown config field(s) foo", "valid: task"]),
-    ("Config-validate", lambda t: mv.Config(steps=0).validate(), ConfigError, ["steps", "got 0", "positive integer"]),
-    ("Config-crop", lambda t: mv.Config(crop_size=101).validate(), ConfigError, ["crop_size", "got 101", "image_size (100)"]),
+    ("Config-validate", lambda t: mv.Config(steps=0), ConfigError, ["steps", "got 0", "positive integer"]),
+    ("Config-crop", lambda t: mv.Config(crop_size=101), ConfigError, ["crop_size", "got 101", "image_size (100)"]),
     ("train-steps", _train(steps=0), ConfigError, ["steps", "got 0"]),
     ("train-batch", _train(batch_size=0), ConfigError, ["batch_size", "got 0"]),
     ("train-device", _train(device="meta"), ConfigError, ["'meta'", "cpu"]),
@@ -367,7 +367,7 @@ API_CASES = [  # (id, call(tmp), error type, words)
      ["action_dim", "positive integer", "got -1"]),
     ("make_agent-action-0", lambda t: mv.make_agent("rad", (9, 100, 100), 0), ConfigError,
      ["action_dim", "positive integer", "got 0"]),
-    ("Config-type", lambda t: mv.Config(steps="5").validate(), ConfigTypeError, ["steps", "an integer", "'5'"]),
+    ("Config-type", lambda t: mv.Config(steps="5"), ConfigTypeError, ["steps", "an integer", "'5'"]),
     ("Config-steps-absurd", lambda t: mv.make_config("smoke", steps=10**20), ConfigError, ["steps", "years", "at most"]),
     ("make_env-task", lambda t: mv.make_env("cartpole-nope"), ConfigError, ["'cartpole-nope'", "cartpole-swingup"]),
     ("ReplayBuffer-capacity", lambda t: mv.ReplayBuffer((3, 8, 8), 1, 2), ConfigError, ["capacity", "got 2"]),
@@ -402,7 +402,6 @@ def test_there_are_at_least_40_bad_inputs():
 
 def test_config_defaults_are_the_lesson_budget_and_valid():
     cfg = mv.Config()
-    assert cfg.validate() is cfg
     lesson = mv.make_config("lesson", out="")
     for name in mv.config.BUDGET_FIELDS:
         assert getattr(cfg, name) == getattr(lesson, name) == mv.BUDGETS["lesson"][name]

@@ -99,7 +99,7 @@ def test_video_is_a_flag_and_a_run_from_before_the_field_still_loads(tmp_path):
     mv.config.add_config_flags(parser)
     assert [parser.parse_args(a).video for a in ([], ["--video"], ["--no-video"])] == [None, True, False]
     with pytest.raises(ConfigError, match="video must be true or false, got 'yes'"):
-        mv.Config(video="yes").validate()
+        mv.Config(video="yes")
     data = mv.make_config("smoke", out=str(tmp_path)).to_dict()
     del data["video"]                                         # a config.json written before it
     (tmp_path / "config.json").write_text(json.dumps(data))

@@ -29,9 +29,12 @@ LINE = re.compile(r"\*\*Running time:\*\*[^\n]*")
 def time_line(minutes: float, load: float) -> str:
     where = ("an otherwise idle machine" if load < 0.5
              else f"a machine shared with other jobs, load {load:.1f} at the start")
-    return (f"**Running time:** {minutes:.1f} min at the `lesson` budget on a {os.cpu_count()}-core CPU "
-            f"of this machine class (measured {datetime.date.today()}, on {where}); seconds at "
-            f"`MINIVITRL_BUDGET=smoke`.")
+    from minivitrl.utils import machine_info   # after main() has put the repo on the path
+    import torch
+    m = machine_info()
+    cpu = f"{m['cores']}-core {m['cpu']} ({torch.backends.cpu.get_cpu_capability()}, torch {m['torch']})"
+    return (f"**Running time:** {minutes:.1f} min at the `lesson` budget on a {cpu} "
+            f"(measured {datetime.date.today()}, on {where}); seconds at `MINIVITRL_BUDGET=smoke`.")
 
 
 def main() -> None:
