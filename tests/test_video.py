@@ -13,7 +13,7 @@ from PIL import Image, ImageSequence
 
 import minivitrl as mv
 from minivitrl import cli, video
-from minivitrl.errors import ConfigError
+from minivitrl.errors import ConfigError, RunFolderError
 
 # An action repeat of 50 makes a 1000-frame cartpole episode 20 agent steps: 20 renders.
 REPEAT, STEPS_PER_EPISODE = 50, 20
@@ -69,6 +69,26 @@ def test_the_gif_has_one_frame_per_agent_step_at_the_control_rate(episode, tmp_p
     err = np.abs(decoded.astype(int) - episode.frames.astype(int))
     assert err.mean() < 3 and err.max() <= 40, (err.mean(), err.max())  # 256 colours, no dithering
     assert path.stat().st_size < 40_000
+
+
+def test_a_kept_episode_loads_back_with_its_traces_step_for_step(episode, tmp_path):
+    path = video.save_episode(episode, tmp_path / "ep.gif")
+    traces = path.with_suffix(".json")
+    assert traces.stat().st_size < 5_000
+    back = video.load_episode(path)
+    assert back.frames.shape == episode.frames.shape  # merged identical frames are expanded again
+    assert np.abs(back.frames.astype(int) - episode.frames.astype(int)).mean() < 3
+    assert np.allclose(back.actions, episode.actions, atol=1e-4) and back.actions.dtype == np.float32
+    assert np.allclose(back.rewards, episode.rewards, atol=1e-4)
+    assert back.total == episode.total and back.step_seconds == episode.step_seconds
+    # a task faster than the GIF rate: each kept frame stands for `gif_stride` steps again
+    fast = video.Episode(episode.frames, episode.actions, episode.rewards, episode.total, 0.04)
+    back = video.load_episode(video.save_episode(fast, tmp_path / "fast.gif"))
+    assert len(back.frames) == len(fast.frames)
+    assert np.abs(back.frames[1::2].astype(int) - fast.frames[0::2].astype(int)).mean() < 3
+    traces.unlink()
+    with pytest.raises(RunFolderError, match="ep.json does not exist"):
+        video.load_episode(path)
 
 
 def test_a_task_faster_than_the_gif_rate_keeps_every_kth_step_in_real_time(tmp_path):
@@ -132,7 +152,8 @@ def test_train_video_writes_one_gif_per_evaluation_and_changes_nothing_else(runs
     with_video, without = runs
     evals = [int(r[1]) for r in metrics(with_video) if r[0] == "eval"]
     assert evals == [0, 20]
-    assert sorted(p.name for p in (with_video / "video").iterdir()) == sorted(f"eval-{s}.gif" for s in evals)
+    assert sorted(p.name for p in (with_video / "video").iterdir()) == sorted(
+        f"eval-{s}.{ext}" for s in evals for ext in ("gif", "json"))
     for step in evals:
         decoded, durations = gif_timeline(with_video / "video" / f"eval-{step}.gif")
         assert len(decoded) == STEPS_PER_EPISODE and sum(durations) == STEPS_PER_EPISODE * STEP_MS

@@ -6,7 +6,7 @@ resumable, done, foreign). Nothing is written until the config is validated, the
 state allows the run and env, buffer and agent are built; a run holds the folder's lock while
 it writes, so a second writer is refused. A resume may change RESUMABLE_FIELDS (each change is
 recorded in machine.jsonl and config.json) and refuses any other change. With --video,
-video/eval-{step}.gif holds each evaluation's first episode (video.py). SIGUSR1 asks for a
+video/eval-{step}.gif (and .json, its traces) holds each evaluation's first episode (video.py). SIGUSR1 asks for a
 checkpoint at the end of the current episode (`kill -USR1 PID`, or to a sweep, which passes it
 on): a run about to be stopped, e.g. at the end of a machine's session, then resumes from
 there instead of from its last evaluation. A checkpoint at an episode's end is the state the

@@ -14,6 +14,7 @@ with every run (measured: a 125-step cartpole episode is 76 kB, see `write_gif`)
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,7 +24,7 @@ import numpy as np
 from ..envs import make_env
 from ..errors import ConfigError, RunFolderError
 from ..sac import make_agent
-from .runfolder import RunFolder, write_atomic
+from .runfolder import RunFolder, read_json, write_atomic
 
 # At most this many frames go into the one palette of a GIF (an even subsample of longer
 # episodes): enough to see every colour a DMC scene has, a bounded cost for 1000-step ones.
@@ -130,8 +131,35 @@ def write_gif(path, frames, step_seconds: float) -> Path:
 
 
 def save_episode(episode: Episode, path) -> Path:
-    """`write_gif` of a recorded episode at its env's control rate."""
-    return write_gif(path, episode.frames, episode.step_seconds)
+    """`write_gif` of a recorded episode at its env's control rate, and beside it (same name,
+    .json) its actions, rewards and return: the traces `episode_player` draws under the
+    frames, a few kB, so a kept recording plays with them again (`load_episode`)."""
+    path = write_gif(path, episode.frames, episode.step_seconds)
+    traces = {"step_seconds": episode.step_seconds, "total": episode.total,
+              "actions": np.round(episode.actions, 4).tolist(), "rewards": np.round(episode.rewards, 4).tolist()}
+    write_atomic(path.with_suffix(".json"), json.dumps(traces).encode())
+    return path
+
+
+def load_episode(path) -> Episode:
+    """The Episode `save_episode` kept at `path` (a GIF and its .json): each GIF frame is
+    repeated by its duration in agent steps, undoing the merging of identical frames and the
+    `gif_stride`, so frame t is again the one decided on at step t (within palette error)."""
+    from PIL import Image, ImageSequence
+
+    path = Path(path)
+    traces = read_json(path.with_suffix(".json"), "an episode's traces (written by save_episode)")
+    step_ms = traces["step_seconds"] * 1000
+    frames = []
+    try:
+        with Image.open(path) as im:
+            for frame in ImageSequence.Iterator(im):
+                frames += [np.asarray(frame.convert("RGB"))] * max(1, round(frame.info["duration"] / step_ms))
+    except OSError as exc:
+        raise RunFolderError(f"{path} cannot be read as a GIF ({exc}); it is written by save_episode") from None
+    rewards = np.asarray(traces["rewards"], np.float64)
+    return Episode(np.stack(frames[:len(rewards)]), np.asarray(traces["actions"], np.float32), rewards,
+                   traces["total"], traces["step_seconds"])
 
 
 
@@ -165,7 +193,8 @@ def load_policy(run_dir):
 
 def watch(run_dir, episodes: int = 1, out=None) -> tuple[Path, list[float], int]:
     """`python -m minivitrl watch`: `episodes` deterministic episodes of a run's latest
-    policy (the mean action, as in its evaluations) into one GIF, default RUN_DIR/watch.gif.
+    policy (the mean action, as in its evaluations) into one GIF, default RUN_DIR/watch.gif
+    (and its traces, watch.json: `save_episode`).
     -> (the GIF's path, each episode's return, the checkpoint's agent step)."""
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"episodes must be a positive integer, got {episodes!r}")
@@ -178,5 +207,6 @@ def watch(run_dir, episodes: int = 1, out=None) -> tuple[Path, list[float], int]
         return agent.act(obs, deterministic=True)
 
     played = [record_episode(env, policy) for _ in range(episodes)]
-    write_gif(out, np.concatenate([e.frames for e in played]), env.step_seconds)
+    save_episode(Episode(*(np.concatenate([getattr(e, k) for e in played]) for k in ("frames", "actions", "rewards")),
+                         sum(e.total for e in played), env.step_seconds), out)
     return out, [e.total for e in played], step
