@@ -258,3 +258,24 @@ def test_the_player_takes_a_recorded_episode(episode):
     player = widgets.episode_player(episode, title="random")
     assert player.play.interval == 500 and player.play.max == STEPS_PER_EPISODE - 1
     assert f"return so far {episode.rewards[0]:.1f}" in player.label.value
+
+
+def test_the_player_takes_a_kept_recording_and_players_sit_side_by_side(episode, tmp_path):
+    pytest.importorskip("ipywidgets")
+    from minivitrl import widgets
+
+    path = video.save_episode(episode, tmp_path / "kept.gif")
+    kept = widgets.episode_player(path, title="kept")
+    assert kept.play.max == STEPS_PER_EPISODE - 1 and np.allclose(kept.rewards, episode.rewards, atol=1e-4)
+    fresh = widgets.episode_player(episode, title="fresh")
+    row = widgets.Row(kept, fresh)
+    bundle = row._repr_mimebundle_()
+    assert "application/vnd.jupyter.widget-view+json" in bundle
+    both = np.asarray(Image.open(io.BytesIO(base64.b64decode(bundle["image/png"]))).convert("RGB"))
+    one = [np.asarray(Image.open(io.BytesIO(p.image.value)).convert("RGB")) for p in (kept, fresh)]
+    assert both.shape[1] == one[0].shape[1] + one[1].shape[1]          # side by side, first frames
+    assert np.array_equal(both[:, one[0].shape[1]:], one[1])
+    first, fresh_first = kept.image.value, fresh.image.value
+    kept.controls["step"].value = 3                                     # each still plays on its own
+    assert kept.image.value != first and fresh.image.value == fresh_first
+    assert fresh.controls["step"].value == 0

@@ -23,7 +23,7 @@ from ..errors import ConfigError, RunFolderError
 from ..experiment.runfolder import RunFolder
 from ..experiment.runs import load_run
 from ..experiment.train import train
-from ..experiment.video import Episode, check_frames
+from ..experiment.video import Episode, check_frames, load_episode
 from ..vit import patchify, random_masking, unpatchify
 
 
@@ -332,7 +332,6 @@ class EpisodePlayer(Live):
     def __init__(self, frames, rewards, actions, step_seconds: float = 0.1, title: str = ""):
         import ipywidgets as w
 
-
         frames = check_frames(frames)
         rewards = np.asarray(rewards, np.float64).reshape(-1)
         actions = np.asarray(actions, np.float64).reshape(len(actions), -1)
@@ -420,13 +419,41 @@ class EpisodePlayer(Live):
 
 def episode_player(episode, rewards=None, actions=None, step_seconds: float = 0.1,
                    title: str = "") -> EpisodePlayer:
-    """An `EpisodePlayer` of a recorded episode (`video.record_episode`), or of arrays:
+    """An `EpisodePlayer` of a recorded episode (`video.record_episode`), of a kept one (the
+    path of a GIF `video.save_episode` wrote, e.g. a shipped run's watch.gif), or of arrays:
     frames (T, H, W, 3) uint8, rewards (T,), actions (T, A)."""
-
+    if isinstance(episode, (str, Path)):
+        episode = load_episode(episode)
     if isinstance(episode, Episode):
         if episode.frames is None:
-                raise ConfigError("this episode was recorded with frames=False: record it with frames=True")
+            raise ConfigError("this episode was recorded with frames=False: record it with frames=True")
         return EpisodePlayer(episode.frames, episode.rewards, episode.actions, episode.step_seconds, title)
     if rewards is None or actions is None:
         raise ConfigError("give a recorded Episode, or frames together with rewards= and actions=")
     return EpisodePlayer(episode, rewards, actions, step_seconds, title)
+
+
+class Row:
+    """Live figures side by side, wrapping to the next line where the page is narrow (lesson
+    05: the untrained, trained and random policies); without a widget front end, their first
+    states side by side in one PNG."""
+
+    def __init__(self, *figures: Live):
+        import ipywidgets as w
+
+        self.figures = figures
+        self.box = w.HBox([f.box for f in figures], layout=w.Layout(flex_flow="row wrap"))
+
+    def _repr_mimebundle_(self, **kwargs):
+        from PIL import Image
+
+        images = [Image.open(io.BytesIO(f.image.value)).convert("RGB") for f in self.figures]
+        row = Image.new("RGB", (sum(i.width for i in images), max(i.height for i in images)), "white")
+        for i, image in enumerate(images):
+            row.paste(image, (sum(j.width for j in images[:i]), 0))
+        buf = io.BytesIO()
+        row.save(buf, format="PNG")
+        data = self.box._repr_mimebundle_(**kwargs)
+        data["image/png"] = base64.b64encode(buf.getvalue()).decode()
+        data["text/plain"] = f"{len(self.figures)} live figures side by side; their first states are the PNG"
+        return data
