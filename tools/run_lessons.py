@@ -11,6 +11,7 @@ wall time, the date, and the machine's load when the notebook started (a smoke r
 outputs are never saved as if they were a lesson's).
 """
 import argparse
+import contextlib
 import datetime
 import os
 import re
@@ -41,19 +42,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("notebooks", nargs="*", type=Path, help="default: notebooks/0*.ipynb")
     parser.add_argument("--budget", choices=("lesson", "smoke"), default="lesson")
+    parser.add_argument("--keep", type=Path, help="run in this new folder and keep it (its runs/), "
+                        "instead of a temporary one: e.g. to ship a run the lesson made")
     args = parser.parse_args()
     paths = args.notebooks or sorted((ROOT / "notebooks").glob("0*.ipynb"))
     os.environ["MINIVITRL_BUDGET"] = args.budget   # the kernels inherit both
     os.environ["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
+    if args.keep and args.keep.exists():
+        sys.exit(f"--keep {args.keep}: the folder exists; give a new one (a lesson starts from an empty runs/)")
     for path in paths:
         nb = nbformat.read(path, as_version=4)
         if not LINE.search(nb.cells[0].source):
             sys.exit(f"{path}: its first cell has no '**Running time:**' line to update")
         load = os.getloadavg()[0]
-        with tempfile.TemporaryDirectory() as work:
+        with (contextlib.nullcontext(args.keep / path.stem) if args.keep else tempfile.TemporaryDirectory()) as work:
+            Path(work).mkdir(parents=True, exist_ok=True)
             start = time.perf_counter()
             NotebookClient(nb, timeout=None, kernel_name="python3", store_widget_state=False,
-                           resources={"metadata": {"path": work}}).execute()
+                           resources={"metadata": {"path": str(work)}}).execute()
             minutes = (time.perf_counter() - start) / 60
         print(f"{path.name}: {minutes:.1f} min at the {args.budget} budget (load {load:.1f} at the start)")
         if args.budget == "lesson":
