@@ -105,6 +105,21 @@ def pretrain(frames, out, steps: int = 1_000, batch_size: int = 64, lr: float | 
     return out
 
 
+# Trained trunks shipped with the course (tools/ship_encoder.py, in pretrain's format, half
+# precision): `vit-rl-<task>` from an RL run's checkpoint (lesson 06's attention),
+# `vit-mae-<task>` a pre-training folder with its decoder (lesson 07's reconstructions).
+SHIPPED = Path(__file__).resolve().parents[1] / "data"
+
+
+def load_encoder(folder):
+    """(encoder, info) of a `pretrain` folder or a SHIPPED one: a fresh ViT of the folder's
+    fields with its trunk (fp32; the projection head stays fresh), in eval mode, and where the
+    weights came from (lesson 06: what a trained encoder attends to)."""
+    data = read_encoder(folder)
+    encoder, _ = build(Config(**data["config"]))
+    return load_encoder_weights(encoder, data["trunk"]).eval(), data["info"]
+
+
 def load_for_viewer(folder):
     """(encoder, mae, crops) of a `pretrain` folder, for `widgets.mae_viewer(*...)`."""
     data = read_encoder(folder)
