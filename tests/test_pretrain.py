@@ -253,3 +253,46 @@ def test_expert_frames_come_from_a_sac_state_run_and_sets_are_made_once(tmp_path
     assert mixed.info["expert_frames"] == 63 and mixed.info["random_frames"] == 63
     with pytest.raises(ConfigError, match="unknown frame source 'imagenet'; valid: random, expert, mix"):
         fr.make_frames("cartpole-swingup", "imagenet", folder)
+
+
+# ------------------------------------------------------------------ shipped trunks (issue 18)
+
+def _ship_tool():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "tools" / "ship_encoder.py"
+    spec = importlib.util.spec_from_file_location("ship_encoder", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_a_shipped_trunk_is_half_precision_and_shows_the_maps_of_the_fp32_one(pretrained, tmp_path):
+    ship = _ship_tool()
+    # an RL run's critic trunk, from its last checkpoint
+    run = tmp_path / "run"
+    mv.train(make_config("smoke", **TINY, seed=3, out=str(run)), progress=False)
+    ship.ship_rl(run, tmp_path / "rl")
+    data = torch.load(tmp_path / "rl" / "encoder.pt", weights_only=True)
+    assert data["format"] == pt.ENCODER_FORMAT and {v.dtype for v in data["trunk"].values()} == {torch.float16}
+    encoder, info = pt.load_encoder(tmp_path / "rl")
+    assert info["trained_by"] == "rl" and info["run"] == "run" and info["step"] == 200 and info["method"] == "vit"
+    assert info["eval_mean"] == round(mv.load_run(run).eval[-1]["eval_mean"], 1)
+    agent_trunk = {k.removeprefix("encoder."): v for k, v in RunFolder(run).checkpoint()["agent"].items()
+                   if k.startswith("encoder.") and not k.startswith(("encoder.fc.", "encoder.ln."))}
+    fp32, _ = pt.build(make_config("smoke", **TINY))
+    pt.load_encoder_weights(fp32, agent_trunk)
+    probe = ship.probe_frames("cartpole-swingup", make_config("smoke", **TINY))
+    for a, b in zip(widgets.attention_maps(encoder, probe), widgets.attention_maps(fp32, probe)):
+        assert (a - b).abs().max() <= ship.TOLERANCE and not torch.equal(a, b)  # rounded, within tolerance
+    # a pre-training folder, decoder and held-out crops included
+    ship.ship_mae(pretrained, tmp_path / "mae", "cartpole-swingup")
+    enc16, mae16, crops16 = pt.load_for_viewer(tmp_path / "mae")
+    enc32, mae32, crops32 = pt.load_for_viewer(pretrained)
+    assert torch.equal(crops16, crops32) and pt.read_encoder(tmp_path / "mae")["info"]["trained_by"] == "mae"
+    assert pt.held_out_loss(enc16, mae16, crops16) == pytest.approx(pt.held_out_loss(enc32, mae32, crops32), rel=0.01)
+    with pytest.raises(SystemExit, match="a rad run"):
+        rad = tmp_path / "rad"
+        mv.train(make_config("smoke", **{**TINY, "method": "rad"}, out=str(rad)), progress=False)
+        ship.ship_rl(rad, tmp_path / "nope")

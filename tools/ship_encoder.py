@@ -43,15 +43,16 @@ def check_attention(cfg, trunk: dict, frames: torch.Tensor) -> float:
                                                           widgets.attention_maps(fp16, frames)))
 
 
-def probe_frames(task: str, seed: int = 7) -> torch.Tensor:
-    """8 centre-cropped stacks of a random-action episode of `task`: where the maps are compared."""
-    env = mv.make_env(task, seed=seed)
+def probe_frames(task: str, cfg, seed: int = 7) -> torch.Tensor:
+    """8 centre-cropped stacks of a random-action episode of `task` at `cfg`'s sizes: where
+    the maps are compared."""
+    env = mv.make_env(task, seed=seed, image_size=cfg.image_size, frame_stack=cfg.frame_stack)
     obs, _ = env.reset()
     stacks = []
     for t in range(40):
         obs, *_ = env.step(torch.empty(env.action_dim).uniform_(-1, 1).numpy())
         if t % 5 == 4:
-            stacks.append(mv.center_crop(torch.as_tensor(obs), 84))
+            stacks.append(mv.center_crop(torch.as_tensor(obs), cfg.crop_size))
     return torch.stack(stacks)
 
 
@@ -62,7 +63,7 @@ def ship_rl(run_dir: Path, out: Path) -> None:
         sys.exit(f"{run_dir} is a {cfg.method} run: ship a ViT's")
     trunk = {k.removeprefix("encoder."): v for k, v in ckpt["agent"].items()
              if k.startswith("encoder.") and not k.removeprefix("encoder.").startswith(PROJECTION)}
-    diff = check_attention(cfg, trunk, probe_frames(cfg.task))
+    diff = check_attention(cfg, trunk, probe_frames(cfg.task, cfg))
     print(f"fp16 vs fp32 attention: largest difference {diff:.2e} (allowed {TOLERANCE})")
     if diff > TOLERANCE:
         sys.exit("half precision changes the maps: not shipped")
@@ -80,7 +81,7 @@ def ship_rl(run_dir: Path, out: Path) -> None:
 def ship_mae(folder: Path, out: Path, task: str) -> None:
     data = read_encoder(folder)
     cfg = mv.Config(**{k: v for k, v in data["config"].items()})
-    diff = check_attention(cfg, data["trunk"], probe_frames(task))
+    diff = check_attention(cfg, data["trunk"], probe_frames(task, cfg))
     encoder, mae, crops = pretrain.load_for_viewer(folder)
     before = pretrain.held_out_loss(encoder, mae, crops)
     print(f"fp16 vs fp32 attention: largest difference {diff:.2e} (allowed {TOLERANCE})")
