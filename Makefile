@@ -5,8 +5,8 @@ PY := $(VENV)/bin/python
 # `pip install torch==2.13.0` takes the CPU wheel; a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 BUDGET ?= $(or $(MINIVITRL_BUDGET),lesson)
-# the shipped RAD runs drawn under the demo's curve (the longest finished RAD runs in results/)
-REFERENCE ?= results/cpu-10k
+# the shipped RAD runs drawn under the demo's curve: the reproduction grid's (results/cpu-100k)
+REFERENCE ?= results/cpu-100k
 
 .PHONY: setup demo test exercises lab bench clean
 
