@@ -1,11 +1,13 @@
-"""A widget lesson in a real JupyterLab, driven by headless Chromium (issue 9).
+"""Widget lessons in a real JupyterLab, driven by headless Chromium (issues 9, 18).
 
-JupyterLab serves a copy of lesson 03 from a temporary folder (token off, smoke budget);
-Chromium runs all its cells, the test moves one of the crop explorer's sliders and checks
-that the displayed image changed and that no cell errored. A screenshot of the page is
+JupyterLab serves a copy of a lesson from a temporary folder (token off, smoke budget);
+Chromium runs all its cells. In lesson 03 the test moves one of the crop explorer's sliders,
+in lesson 01 it presses the episode player's Play button, and checks that the displayed
+image changed and that no cell errored. A screenshot of the page is
 saved in the test's temporary folder. `.ci/run` installs Chromium (Debian's `chromium`);
 playwright comes with the `dev` extra.
 """
+import contextlib
 import json
 import os
 import shutil
@@ -21,6 +23,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 LESSON = "03_augmentation_and_cnn.ipynb"
+PLAYER_LESSON = "01_pixels_env.ipynb"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 # No network here: without the background-networking flags Chromium keeps dialling out.
 FLAGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -124,13 +127,16 @@ def errors(notebook: dict) -> list[str]:
             for o in c.get("outputs", []) if o["output_type"] == "error"]
 
 
-def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
+@contextlib.contextmanager
+def lesson_in_lab(tmp_path, lesson: str):
+    """A copy of `lesson` open in JupyterLab in headless Chromium with all its cells run
+    (no cell errored, every code cell ran): yields the page; the server stops after."""
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed (pip install -e '.[dev]')")
     if CHROMIUM is None:
         pytest.skip("no chromium on PATH (Debian: apt-get install chromium; .ci/run installs it)")
     folder = tmp_path / "lab"
     folder.mkdir()
-    shutil.copy(ROOT / "notebooks" / LESSON, folder / LESSON)
+    shutil.copy(ROOT / "notebooks" / lesson, folder / lesson)
     port = free_port()
     server = start_lab(folder, port)
     try:
@@ -138,34 +144,57 @@ def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
             browser = launch(p, tmp_path / "profile")
             page = browser.new_page()
             page.set_default_timeout(60_000)
-            notebook = run_lesson(page, port, LESSON)
+            notebook = run_lesson(page, port, lesson)
             code = [c for c in notebook["cells"] if c["cell_type"] == "code"]
             assert errors(notebook) == []
             assert all(c["execution_count"] for c in code), "a cell did not run"
             dismiss_news(page)
-
-            image = page.locator("img.widget-image").first   # the crop explorer's figure
-            image.scroll_into_view_if_needed()
-            page.wait_for_function("document.querySelector('img.widget-image').naturalWidth > 0")
-            before_src, before = image.get_attribute("src"), image.screenshot()
-            readout = page.locator(".widget-slider .widget-readout").first
-            value = readout.inner_text()
-            handle = page.locator(".widget-slider .noUi-handle").first
-            box = handle.bounding_box()
-            page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
-            page.mouse.down()
-            page.mouse.move(box["x"] + 120, box["y"] + box["height"] / 2, steps=8)
-            page.mouse.up()
-            page.wait_for_function(f"document.querySelector('img.widget-image').src !== {json.dumps(before_src)}",
-                                   timeout=30_000)
-            time.sleep(0.5)
-            after = image.screenshot()
-            page.screenshot(path=str(tmp_path / "jupyterlab.png"), full_page=False)
-            assert readout.inner_text() != value, "the slider did not move"
-            assert after != before, "the image was replaced by an identical one"
+            yield page
             assert errors(json.loads(page.evaluate(
                 "JSON.stringify(window.jupyterapp.shell.currentWidget.content.model.toJSON())"))) == []
             browser.close()
     finally:
         stop(server, folder)
+
+
+def test_widget_lesson_runs_and_its_slider_redraws_the_image(tmp_path):
+    with lesson_in_lab(tmp_path, LESSON) as page:
+        image = page.locator("img.widget-image").first   # the crop explorer's figure
+        image.scroll_into_view_if_needed()
+        page.wait_for_function("document.querySelector('img.widget-image').naturalWidth > 0")
+        before_src, before = image.get_attribute("src"), image.screenshot()
+        readout = page.locator(".widget-slider .widget-readout").first
+        value = readout.inner_text()
+        handle = page.locator(".widget-slider .noUi-handle").first
+        box = handle.bounding_box()
+        page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+        page.mouse.down()
+        page.mouse.move(box["x"] + 120, box["y"] + box["height"] / 2, steps=8)
+        page.mouse.up()
+        page.wait_for_function(f"document.querySelector('img.widget-image').src !== {json.dumps(before_src)}",
+                               timeout=30_000)
+        time.sleep(0.5)
+        after = image.screenshot()
+        page.screenshot(path=str(tmp_path / "jupyterlab.png"), full_page=False)
+        assert readout.inner_text() != value, "the slider did not move"
+        assert after != before, "the image was replaced by an identical one"
     assert (tmp_path / "jupyterlab.png").stat().st_size > 10_000
+
+
+def test_the_episode_player_plays_when_play_is_pressed(tmp_path):
+    """Lesson 01's player: pressing Play moves the step slider at the control rate and the
+    kernel redraws the frame (issue 18)."""
+    with lesson_in_lab(tmp_path, PLAYER_LESSON) as page:
+        player = page.locator(".widget-vbox:has(.widget-play)").last
+        player.scroll_into_view_if_needed()
+        image = player.locator("img.widget-image").first
+        readout = player.locator(".widget-slider .widget-readout").first
+        assert readout.inner_text() == "0"
+        before_src = image.get_attribute("src")
+        player.locator(".widget-play button").first.click()           # the play button
+        page.wait_for_function("([el, src]) => el.src !== src", arg=[image.element_handle(), before_src],
+                               timeout=30_000)
+        time.sleep(1.0)                                                 # ~12 steps at 80 ms a step
+        assert int(readout.inner_text()) >= 2, "the player did not advance"
+        assert image.get_attribute("src") != before_src, "the frame did not change"
+        page.screenshot(path=str(tmp_path / "player.png"), full_page=False)
