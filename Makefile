@@ -19,7 +19,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -e ".[dev]"
 	touch $@
 
-# The main job: RAD on cartpole-swingup at the `lesson` budget (about 22 min on 2 idle AVX2 cores) ->
+# The main job: RAD on cartpole-swingup at the `lesson` budget (about 13 min on 2 idle AVX2 cores) ->
 # runs/demo/{metrics.csv,curve.png}; `make demo BUDGET=cpu-10k` is the longer run of results/cpu-10k
 # What runs/demo holds is RunFolder's to say (new, restartable, resumable, done, foreign):
 # a run there is continued, anything else started (a foreign folder is refused by train).
