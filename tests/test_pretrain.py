@@ -268,7 +268,7 @@ def _ship_tool():
     return module
 
 
-def test_a_shipped_trunk_is_half_precision_and_shows_the_maps_of_the_fp32_one(pretrained, tmp_path):
+def test_a_shipped_trunk_is_half_precision_and_shows_the_maps_of_the_fp32_one(pretrained, tmp_path, monkeypatch):
     ship = _ship_tool()
     # an RL run's critic trunk, from its last checkpoint
     run = tmp_path / "run"
@@ -292,6 +292,13 @@ def test_a_shipped_trunk_is_half_precision_and_shows_the_maps_of_the_fp32_one(pr
     enc32, mae32, crops32 = pt.load_for_viewer(pretrained)
     assert torch.equal(crops16, crops32) and pt.read_encoder(tmp_path / "mae")["info"]["trained_by"] == "mae"
     assert pt.held_out_loss(enc16, mae16, crops16) == pytest.approx(pt.held_out_loss(enc32, mae32, crops32), rel=0.01)
+    # a refused ship is checked before it is written: what was shipped stays, and no draft is left
+    shipped = (tmp_path / "mae" / "encoder.pt").read_bytes()
+    monkeypatch.setattr(ship, "TOLERANCE", 0.0)
+    with pytest.raises(SystemExit, match="not shipped"):
+        ship.ship_mae(pretrained, tmp_path / "mae", "cartpole-swingup")
+    assert (tmp_path / "mae" / "encoder.pt").read_bytes() == shipped and not (tmp_path / "mae.draft").exists()
+    monkeypatch.undo()
     with pytest.raises(SystemExit, match="a rad run"):
         rad = tmp_path / "rad"
         mv.train(make_config("smoke", **{**TINY, "method": "rad"}, out=str(rad)), progress=False)

@@ -198,3 +198,23 @@ def test_report_cli_writes_every_file(tmp_path):
     p = subprocess.run([sys.executable, "-m", "minivitrl", "report", tmp_path / "nothing"],
                        capture_output=True, text=True, env=env, timeout=300)
     assert p.returncode == 2 and p.stderr.count("\n") == 1 and "holds no run folders" in p.stderr
+
+
+def test_a_reference_run_is_labelled_by_its_code_and_never_counted_as_ours(tmp_path):
+    """tools/rad_reference.py's folders: our settings (a valid rad Config) run by RAD's own code."""
+    from minivitrl.errors import RunFolderError
+    from minivitrl.experiment.runs import load_run
+
+    ours = fake_run(tmp_path, "rad", 1, {0: 10.0, 200: 300.0})
+    ref = fake_run(tmp_path / "made-elsewhere", "rad", 1, {0: 12.0, 200: 500.0})
+    (ref / "reference.json").write_text(json.dumps({"label": "RAD's code", "code": "MishaLaskin/rad"}))
+    with pytest.raises(RunFolderError, match="holds no run folders"):  # alone, it is no run of ours
+        report.find_runs(ref.parent)
+    ref = ref.rename(tmp_path / "cartpole-swingup-rad-reference-s1")
+    assert report.find_runs(tmp_path) == {(TASK, "rad", 1): ours}  # not over our seed 1
+    assert report.collect(tmp_path, [None])["tables"][None][TASK]["rad"]["scores"] == {1: 300.0}
+    assert load_run(ref).label == "RAD's code cartpole-swingup s1" and load_run(ref).eval[-1]["eval_mean"] == 500.0
+    assert load_run(ours).label == "rad cartpole-swingup s1"
+    (ref / "reference.json").write_text("[1]")
+    with pytest.raises(RunFolderError, match="not a reference run's record"):
+        load_run(ref)

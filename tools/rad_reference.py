@@ -20,12 +20,15 @@ paper's Table II as `minivitrl.make_config` holds them (feature dim 128, lr 1e-3
 RAD's own values where our Config has no such field (Adam beta1 0.9 for actor and critic,
 4 conv layers of 32 filters). RAD's `--data_augs crop`.
 
-The run folder is laid out as `train` writes it: config.json (method `rad-reference`, so
-`plot` labels it and it never collides with our `rad` runs), metrics.csv in
+The run folder is laid out as `train` writes it: config.json (the settings, as a valid `rad`
+Config: what the two codes share), reference.json (which code ran them; `plot` labels the run
+"RAD's code" and `report` never counts it as our `rad`), metrics.csv in
 `minivitrl.experiment.runs.COLUMNS` (one train row per episode with that episode's mean losses, one
 eval row per evaluation), machine.jsonl, and checkpoint.pt after each evaluation (the agent,
 its optimisers, the buffer's filled part, every RNG, the log's length), so a killed run
 continues with `--resume` exactly where it was: `python -m minivitrl plot OUT/* runs/...`.
+SIGUSR1 asks for a checkpoint at the end of the current episode, as it does of `train` (a
+session about to end sends it, and loses nothing); the run goes on.
 
 Stubs (RAD's modules import these at import time, but nothing on this path uses them):
   gym       utils.py subclasses gym.Wrapper for its FrameStack; gym.spaces is used only
@@ -43,6 +46,7 @@ import importlib
 import json
 import os
 import random
+import signal
 import sys
 import time
 import types
@@ -97,6 +101,18 @@ def import_rad(rad_dir: Path):
     stubbed = stub_missing()
     sys.path.insert(0, str(rad_dir))
     return importlib.import_module("curl_sac"), importlib.import_module("utils"), stubbed
+
+
+def rad_commit(rad_dir: Path) -> str:
+    """The clone's commit (git, or a VERSION file beside it), or "unknown"."""
+    import subprocess
+    try:
+        return subprocess.run(["git", "-C", str(rad_dir), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        import re
+        found = re.search(r"\b[0-9a-f]{40}\b", (rad_dir / "VERSION").read_text()) if (rad_dir / "VERSION").exists() else None
+        return found.group(0) if found else "unknown"
 
 
 class Losses:
@@ -167,6 +183,7 @@ def load(path: Path, agent, buf, env) -> dict:
     state = torch.load(path, map_location="cpu", weights_only=False)  # our own file: numpy RNG tuples
     if state.get("format") != FORMAT:
         sys.exit(f"rad_reference: {path} is not this tool's checkpoint")
+    state.setdefault("evaluated", True)  # False: written at an episode's end, before that step's evaluation
     for k, m in nets(agent).items():
         m.load_state_dict(state["nets"][k])
     with torch.no_grad():
@@ -203,6 +220,8 @@ def main(argv=None) -> int:
                    help="the folder that gets TASK-rad-reference-sSEED/")
     p.add_argument("--resume", action="store_true", help="continue the run from its checkpoint.pt")
     args = p.parse_args(argv)
+    asked = []  # SIGUSR1: a checkpoint at this episode's end
+    signal.signal(signal.SIGUSR1, lambda *_: asked.append(True))
 
     cfg = make_config(args.budget, task=args.task, method="rad", seed=args.seed, steps=args.steps,
                       init_steps=args.init_steps, batch_size=args.batch_size, eval_every=args.eval_every,
@@ -241,10 +260,12 @@ def main(argv=None) -> int:
         with open(log_path, "r+b") as f:  # cut the rows written after the checkpoint (made again)
             f.truncate(state["log_offset"])
     else:
-        config = {**cfg.to_dict(), "method": "rad-reference", "out": str(run_dir), "device": str(device),
-                  "reference": {"code": "MishaLaskin/rad curl_sac.RadSacAgent", "rad_dir": str(args.rad_dir),
-                                "data_augs": "crop", "num_layers": 4, "num_filters": 32}}
-        (run_dir / "config.json").write_text(json.dumps(config, indent=2))
+        config = cfg.replace(out=str(run_dir), device=device.type)
+        (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+        reference = {"label": "RAD's code", "code": "MishaLaskin/rad", "commit": rad_commit(args.rad_dir),
+                     "agent": "curl_sac.RadSacAgent", "data_augs": "crop", "num_layers": 4, "num_filters": 32,
+                     "actor_beta": 0.9, "critic_beta": 0.9, "loop": "train.py's, in this tool"}
+        (run_dir / "reference.json").write_text(json.dumps(reference, indent=2))
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(COLUMNS)
     with open(run_dir / "machine.jsonl", "a") as f:
@@ -255,7 +276,7 @@ def main(argv=None) -> int:
         with open(log_path, "a", newline="") as f:
             csv.writer(f).writerow(["" if row.get(c) is None else row[c] for c in COLUMNS])
 
-    t0, resumed = time.perf_counter(), args.resume
+    t0, resumed = time.perf_counter(), args.resume and state["evaluated"]
     done, ep_reward, ep_steps, ep_start = True, 0.0, 0, time.perf_counter()
     while step <= cfg.steps:
         if step % cfg.eval_every == 0 or step == cfg.steps:  # RAD's train.py: evaluate, then go on
@@ -266,8 +287,8 @@ def main(argv=None) -> int:
                        "wall_time": round(elapsed + time.perf_counter() - t0, 2)})
                 print(f"step {step}: eval {np.mean(returns):.1f} ± {np.std(returns):.1f}", flush=True)
                 elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
-                save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed},
-                     log_path.stat().st_size)
+                save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
+                                                  "evaluated": True}, log_path.stat().st_size)
                 done = True  # the evaluation played on this env: the next step starts an episode
             resumed = False
             if step == cfg.steps:
@@ -291,6 +312,12 @@ def main(argv=None) -> int:
             write({"kind": "train", "step": step, "frame": step * repeat, "episode": episode,
                    "episode_reward": ep_reward, "wall_time": round(elapsed + now - t0, 2),
                    "steps_per_sec": round(ep_steps / (now - ep_start), 2), **L.episode_means()})
+            if asked:  # before this step's evaluation, if one is due: the resume makes it
+                elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
+                save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
+                                                  "evaluated": False}, log_path.stat().st_size)
+                print(f"checkpoint at step {step} (SIGUSR1)", flush=True)
+                asked.clear()
     print(f"done: {run_dir}", flush=True)
     return 0
 

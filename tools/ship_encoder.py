@@ -23,7 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import minivitrl as mv  # noqa: E402
 from minivitrl import pretrain, widgets  # noqa: E402
-from minivitrl.encoders import PROJECTION, load_encoder_weights  # noqa: E402
+from minivitrl.encoders import load_encoder_weights, trunk_state_dict  # noqa: E402
 from minivitrl.experiment.runfolder import ENCODER_FIELDS, ENCODER_FORMAT, RunFolder, read_encoder  # noqa: E402
 
 TOLERANCE = 2e-3  # largest change of an attention weight (uniform: 1/49 = 0.020) allowed by fp16
@@ -61,8 +61,9 @@ def ship_rl(run_dir: Path, out: Path) -> None:
     cfg, ckpt, run = folder.config(), folder.checkpoint(), mv.load_run(run_dir)
     if not cfg.method.startswith("vit"):
         sys.exit(f"{run_dir} is a {cfg.method} run: ship a ViT's")
-    trunk = {k.removeprefix("encoder."): v for k, v in ckpt["agent"].items()
-             if k.startswith("encoder.") and not k.removeprefix("encoder.").startswith(PROJECTION)}
+    vit, _ = pretrain.build(cfg)  # a strict load: the checkpoint's encoder is exactly this ViT
+    vit.load_state_dict({k.removeprefix("encoder."): v for k, v in ckpt["agent"].items() if k.startswith("encoder.")})
+    trunk = trunk_state_dict(vit)
     diff = check_attention(cfg, trunk, probe_frames(cfg.task, cfg))
     print(f"fp16 vs fp32 attention: largest difference {diff:.2e} (allowed {TOLERANCE})")
     if diff > TOLERANCE:
@@ -85,16 +86,20 @@ def ship_mae(folder: Path, out: Path, task: str) -> None:
     encoder, mae, crops = pretrain.load_for_viewer(folder)
     before = pretrain.held_out_loss(encoder, mae, crops)
     print(f"fp16 vs fp32 attention: largest difference {diff:.2e} (allowed {TOLERANCE})")
-    out.mkdir(parents=True, exist_ok=True)
+    draft = out.with_name(out.name + ".draft")  # checked there first: `out` only ever holds a checked trunk
+    shutil.rmtree(draft, ignore_errors=True)
+    draft.mkdir(parents=True)
     torch.save({**data, "trunk": half(data["trunk"]), "mae": half(data["mae"]),
                 "info": {**data["info"], "trained_by": "mae", "task": task, "fp16_attention_error": diff}},
-               out / "encoder.pt")
-    shutil.copyfile(folder / "reconstructions.pt", out / "reconstructions.pt")
-    after = pretrain.held_out_loss(*pretrain.load_for_viewer(out))
+               draft / "encoder.pt")
+    shutil.copyfile(folder / "reconstructions.pt", draft / "reconstructions.pt")
+    after = pretrain.held_out_loss(*pretrain.load_for_viewer(draft))
     print(f"MAE loss on the 8 kept crops: fp32 {before:.4f}, fp16 {after:.4f}")
     if diff > TOLERANCE or abs(after - before) > 0.01 * before:
-        shutil.rmtree(out)
+        shutil.rmtree(draft)
         sys.exit("half precision changes the maps or the reconstructions: not shipped")
+    shutil.rmtree(out, ignore_errors=True)
+    draft.rename(out)
     print(f"{out}: {sum(p.stat().st_size for p in out.iterdir()) / 1e6:.2f} MB; {data['info']}")
 
 

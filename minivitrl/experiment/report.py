@@ -46,7 +46,8 @@ def paper_column(step: float) -> str:
 
 
 def find_runs(root) -> dict:
-    """{(task, method, seed): run folder or None}: the sweep's grid plus every run folder."""
+    """{(task, method, seed): run folder or None}: the sweep's grid plus every run folder of
+    ours (a reference run, made by other code at our settings, is not our method's)."""
     root = Path(root)
     if not root.is_dir():
         raise RunFolderError(f"{root} is a file, not a sweep's folder" if root.exists() else
@@ -62,8 +63,9 @@ def find_runs(root) -> dict:
         for name, r in entries.items():
             runs[(r["task"], r["method"], r["seed"])] = root / name if (root / name / "metrics.csv").exists() else None
     for cfg_path in sorted(root.glob("*/config.json")):
-        if (cfg_path.parent / "metrics.csv").exists():
-            c = RunFolder(cfg_path.parent).config_dict()
+        folder = RunFolder(cfg_path.parent)
+        if folder.log_path.exists() and folder.reference() is None:
+            c = folder.config_dict()
             runs[(c["task"], c["method"], c["seed"])] = cfg_path.parent
     if not runs:
         raise RunFolderError(f"{root} holds no run folders (TASK-METHOD-sSEED/metrics.csv) and no sweep.json")

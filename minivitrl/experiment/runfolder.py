@@ -133,8 +133,20 @@ class RunFolder:
         self.config_path = self.path / "config.json"
         self.log_path = self.path / "metrics.csv"
         self.checkpoint_path = self.path / "checkpoint.pt"
+        self.reference_path = self.path / "reference.json"
 
     # --- reading ---
+
+    def reference(self) -> dict | None:
+        """reference.json, or None. It marks a run made by other code at this config's settings
+        (tools/rad_reference.py: RAD's own agent): plotted beside ours under its `label`, never
+        counted as our method's run by `report`."""
+        if not self.reference_path.exists():
+            return None
+        data = read_json(self.reference_path, "a JSON object naming a reference run's code")
+        if not isinstance(data, dict) or not isinstance(data.get("label"), str):
+            raise RunFolderError(f"{self.reference_path} is not a reference run's record (a JSON object with a label)")
+        return data
 
     def config_dict(self) -> dict:
         """config.json as stored; RunFolderError unless it is a run's (task, method, seed)."""

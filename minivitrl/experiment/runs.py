@@ -18,10 +18,13 @@ class Run:
     config: dict
     train: list[dict]   # one row per training episode
     eval: list[dict]    # one row per evaluation: step, frame, eval_mean, eval_std, ...
+    reference: dict | None = None  # reference.json: the run was made by other code (its label)
 
     @property
     def label(self) -> str:
         c = self.config
+        if self.reference:
+            return f"{self.reference['label']} {c['task']} s{c['seed']}"
         init = f" from {Path(c['init_encoder']).name}" if c.get("init_encoder") else ""  # lesson 10
         frozen = " (frozen)" if c.get("encoder_mode") == "frozen" else ""
         return f"{c['method']}{init}{frozen} {c['task']} s{c['seed']}"
@@ -35,7 +38,7 @@ def load_run(run_dir) -> Run:
         raise RunFolderError(f"{folder.path} is not a run folder (no metrics.csv)")
     rows = folder.rows()
     return Run(folder.path, folder.config().to_dict(), [r for r in rows if r["kind"] == "train"],
-               [r for r in rows if r["kind"] == "eval"])
+               [r for r in rows if r["kind"] == "eval"], folder.reference())
 
 
 def random_level(task: str, action_repeat: int = 0, episodes: int = RANDOM_EPISODES) -> tuple[float, float]:
