@@ -14,7 +14,7 @@ RESULTS = Path(__file__).resolve().parents[1] / "results"
 LIMITS = {".gif": 200_000, ".json": 20_000, ".png": 250_000, ".csv": 200_000, ".jsonl": 20_000}
 FILES = sorted(p for p in RESULTS.rglob("*") if p.is_file())
 # a run is shipped once its folder holds metrics.csv; the grids that record their final policy
-RECORDED_GRIDS = ("cpu-100k",)
+RECORDED_GRIDS = ("cpu-100k", "cpu-200k")
 
 
 def test_results_holds_no_checkpoints_and_every_file_is_small():
