@@ -46,7 +46,9 @@ import importlib
 import json
 import os
 import random
+import re
 import signal
+import subprocess
 import sys
 import time
 import types
@@ -60,7 +62,7 @@ sys.path.insert(0, str(ROOT))
 
 from minivitrl.config import make_config  # noqa: E402
 from minivitrl.envs import make_env  # noqa: E402
-from minivitrl.experiment.runfolder import COLUMNS  # noqa: E402
+from minivitrl.experiment.runfolder import COLUMNS, RunFolder, write_atomic  # noqa: E402
 from minivitrl.utils import machine_info  # noqa: E402
 
 FORMAT = "minivitrl-rad-reference-1"
@@ -105,12 +107,10 @@ def import_rad(rad_dir: Path):
 
 def rad_commit(rad_dir: Path) -> str:
     """The clone's commit (git, or a VERSION file beside it), or "unknown"."""
-    import subprocess
     try:
         return subprocess.run(["git", "-C", str(rad_dir), "rev-parse", "HEAD"], capture_output=True, text=True,
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        import re
         found = re.search(r"\b[0-9a-f]{40}\b", (rad_dir / "VERSION").read_text()) if (rad_dir / "VERSION").exists() else None
         return found.group(0) if found else "unknown"
 
@@ -260,12 +260,12 @@ def main(argv=None) -> int:
         with open(log_path, "r+b") as f:  # cut the rows written after the checkpoint (made again)
             f.truncate(state["log_offset"])
     else:
-        config = cfg.replace(out=str(run_dir), device=device.type)
-        (run_dir / "config.json").write_text(json.dumps(config.to_dict(), indent=2))
+        folder = RunFolder(run_dir)
+        folder.write_config(cfg.replace(out=str(run_dir), device=device.type))
         reference = {"label": "RAD's code", "code": "MishaLaskin/rad", "commit": rad_commit(args.rad_dir),
                      "agent": "curl_sac.RadSacAgent", "data_augs": "crop", "num_layers": 4, "num_filters": 32,
                      "actor_beta": 0.9, "critic_beta": 0.9, "loop": "train.py's, in this tool"}
-        (run_dir / "reference.json").write_text(json.dumps(reference, indent=2))
+        write_atomic(folder.reference_path, json.dumps(reference, indent=2).encode())
         with open(log_path, "w", newline="") as f:
             csv.writer(f).writerow(COLUMNS)
     with open(run_dir / "machine.jsonl", "a") as f:
@@ -277,6 +277,14 @@ def main(argv=None) -> int:
             csv.writer(f).writerow(["" if row.get(c) is None else row[c] for c in COLUMNS])
 
     t0, resumed = time.perf_counter(), args.resume and state["evaluated"]
+
+    def checkpoint(evaluated: bool) -> None:
+        """Save at `step`; `evaluated`: after that step's evaluation (else the resume makes it)."""
+        nonlocal elapsed, t0
+        elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
+        save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
+                                          "evaluated": evaluated}, log_path.stat().st_size)
+
     done, ep_reward, ep_steps, ep_start = True, 0.0, 0, time.perf_counter()
     while step <= cfg.steps:
         if step % cfg.eval_every == 0 or step == cfg.steps:  # RAD's train.py: evaluate, then go on
@@ -286,9 +294,7 @@ def main(argv=None) -> int:
                        "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
                        "wall_time": round(elapsed + time.perf_counter() - t0, 2)})
                 print(f"step {step}: eval {np.mean(returns):.1f} ± {np.std(returns):.1f}", flush=True)
-                elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
-                save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
-                                                  "evaluated": True}, log_path.stat().st_size)
+                checkpoint(evaluated=True)
                 done = True  # the evaluation played on this env: the next step starts an episode
             resumed = False
             if step == cfg.steps:
@@ -312,10 +318,8 @@ def main(argv=None) -> int:
             write({"kind": "train", "step": step, "frame": step * repeat, "episode": episode,
                    "episode_reward": ep_reward, "wall_time": round(elapsed + now - t0, 2),
                    "steps_per_sec": round(ep_steps / (now - ep_start), 2), **L.episode_means()})
-            if asked:  # before this step's evaluation, if one is due: the resume makes it
-                elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
-                save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
-                                                  "evaluated": False}, log_path.stat().st_size)
+            if asked:  # before this step's evaluation, if one is due
+                checkpoint(evaluated=False)
                 print(f"checkpoint at step {step} (SIGUSR1)", flush=True)
                 asked.clear()
     print(f"done: {run_dir}", flush=True)
