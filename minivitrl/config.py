@@ -44,6 +44,10 @@ BUDGETS: dict[str, dict] = {
     # 100 000 env frames per task, evaluated every 10 000 frames
     "cpu-100k": dict(frames=100_000, eval_every_frames=10_000, init_steps=1_000,
                      eval_episodes=10, batch_size=128, replay_capacity=100_000),
+    # the reproduction grid's: cpu-100k run twice as long, because at 100 000 frames RAD
+    # cleared the random bar on one seed of two (results/cpu-100k/README.md)
+    "cpu-200k": dict(frames=200_000, eval_every_frames=10_000, init_steps=1_000,
+                     eval_episodes=10, batch_size=128, replay_capacity=100_000),
     # Table II exactly: 500 000 agent steps, batch 512
     "paper": dict(steps=500_000, init_steps=1_000, eval_every=10_000, eval_episodes=10,
                   batch_size=512, replay_capacity=100_000),

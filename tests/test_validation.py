@@ -414,6 +414,8 @@ def test_a_budget_is_applied_when_the_config_is_made_and_a_config_cannot_change(
     assert mv.Config(budget="paper", steps=7).steps == 7          # a length given wins
     frames = mv.Config(budget="cpu-100k", task="walker-walk")    # 100 000 frames / repeat 2
     assert (frames.steps, frames.eval_every) == (50_000, 5_000)
+    grid = mv.Config(budget="cpu-200k", task="cartpole-swingup")  # the grid's: 200 000 frames / repeat 8
+    assert (grid.steps, grid.eval_every, grid.batch_size) == (25_000, 1_250, 128)
     with pytest.raises(ConfigError, match="unknown budget 'papr'; valid: smoke, lesson"):
         mv.Config(budget="papr")
     with pytest.raises(dataclasses.FrozenInstanceError):

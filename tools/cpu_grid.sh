@@ -1,0 +1,47 @@
+#!/usr/bin/env bash
+# The CPU reproduction grid (results/cpu-200k/README.md), restartable from any point: each
+# step skips what is done and resumes what is not, so after a crash or a session's end the
+# same command goes on.  Runs from a frozen copy of the code, outside the work tree:
+#   GRID=~/mvruns tools/cpu_grid.sh freeze         # copy this checkout to $GRID/code (once)
+#   cd $GRID && nohup setsid code/tools/cpu_grid.sh run >> grid.log 2>&1 < /dev/null &
+#   $GRID/code/tools/cpu_grid.sh checkpoint        # minutes before a session ends: SIGUSR1
+# A run's checkpoint holds its replay buffer (hundreds of MB): it lives in $GRID only, and a
+# new machine starts the unfinished run again (results/cpu-200k/README.md, interruptions).
+# One run at a time with 2 torch threads (the fastest way through one run on 2 cores); RAD's
+# two seeds first, because the budget's decision rule reads them; then the ViT methods.
+set -euo pipefail
+GRID=${GRID:-$HOME/mvruns}
+BUDGET=${BUDGET:-cpu-200k}
+PY=${PY:-$GRID/code/.venv/bin/python}
+here=$(cd "$(dirname "$0")/.." && pwd)
+case "${1:-}" in
+  freeze)
+    mkdir -p "$GRID/code"
+    (cd "$here" && git ls-files -z --cached --others --exclude-standard | tar -c --null -T - ) | tar -x -C "$GRID/code"
+    echo "$(git -C "$here" rev-parse HEAD)$(git -C "$here" status --porcelain | grep -q . && echo ' plus uncommitted changes'), frozen $(date -u +%FT%TZ)" > "$GRID/code/VERSION"
+    ln -sfn "$here/.venv" "$GRID/code/.venv"
+    cat "$GRID/code/VERSION";;
+  run)
+    export PYTHONPATH="$GRID/code" OMP_NUM_THREADS=2
+    sweep=("$PY" -m minivitrl sweep --tasks cartpole-swingup --seeds 1 2 --budget "$BUDGET"
+           --workers 1 --threads 2 --out "$GRID/$BUDGET" --no-progress)
+    echo "== $(date -u +%FT%TZ) RAD seeds";  "${sweep[@]}" --methods rad
+    # the RAD column's reference: one seed of RAD's own code (a clone, or an export with a
+    # VERSION file naming its commit, in $GRID/rad), at the same settings and length
+    steps=$("$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)")
+    ref=$GRID/$BUDGET-rad-reference
+    if [ -d "$GRID/rad" ] && ! grep -q "^eval,$steps," "$ref/cartpole-swingup-rad-reference-s1/metrics.csv" 2>/dev/null; then
+      echo "== $(date -u +%FT%TZ) RAD's code, seed 1"
+      resume=(); [ -f "$ref/cartpole-swingup-rad-reference-s1/checkpoint.pt" ] && resume=(--resume)
+      "$PY" "$GRID/code/tools/rad_reference.py" --rad-dir "$GRID/rad" --seed 1 --budget "$BUDGET" \
+        --out "$ref" "${resume[@]}" >> "$ref.log" 2>&1
+    fi
+    echo "== $(date -u +%FT%TZ) all methods"; "${sweep[@]}" --methods all
+    echo "== $(date -u +%FT%TZ) grid done";;
+  checkpoint)
+    # the sweep passes SIGUSR1 to its worker, which checkpoints at the end of its episode
+    # (rad_reference.py does the same)
+    pkill -USR1 -f "minivitrl sweep|tools/rad_reference.py" && echo "SIGUSR1 sent $(date -u +%FT%TZ)" \
+      || echo "nothing of the grid is running";;
+  *) echo "usage: GRID=DIR $0 freeze | run | checkpoint" >&2; exit 2;;
+esac
