@@ -41,7 +41,6 @@ termcolor, torchvision) and video (imageio) are never imported: the agent's `L` 
 from __future__ import annotations
 
 import argparse
-import csv
 import importlib
 import json
 import os
@@ -62,7 +61,7 @@ sys.path.insert(0, str(ROOT))
 
 from minivitrl.config import make_config  # noqa: E402
 from minivitrl.envs import make_env  # noqa: E402
-from minivitrl.experiment.runfolder import COLUMNS, RunFolder, write_atomic  # noqa: E402
+from minivitrl.experiment.runfolder import MetricsLog, RunFolder, write_atomic  # noqa: E402
 from minivitrl.utils import machine_info  # noqa: E402
 
 FORMAT = "minivitrl-rad-reference-1"
@@ -227,7 +226,8 @@ def main(argv=None) -> int:
                       init_steps=args.init_steps, batch_size=args.batch_size, eval_every=args.eval_every,
                       eval_episodes=args.eval_episodes, device="cpu")
     run_dir = args.out / f"{cfg.task}-rad-reference-s{cfg.seed}"
-    ckpt_path, log_path = run_dir / "checkpoint.pt", run_dir / "metrics.csv"
+    folder = RunFolder(run_dir)
+    ckpt_path, log = run_dir / "checkpoint.pt", MetricsLog(folder.log_path)
     if ckpt_path.exists() != args.resume:
         sys.exit(f"rad_reference: {run_dir} " + ("already holds a run: pass --resume or choose another --out"
                                                   if ckpt_path.exists() else "holds no checkpoint to resume"))
@@ -257,24 +257,16 @@ def main(argv=None) -> int:
     if args.resume:
         state = load(ckpt_path, agent, buf, env)
         step, episode, elapsed = state["step"], state["episode"], state["elapsed"]
-        with open(log_path, "r+b") as f:  # cut the rows written after the checkpoint (made again)
-            f.truncate(state["log_offset"])
+        log.reopen(state["log_offset"], step)  # cut the rows written after the checkpoint (made again)
     else:
-        folder = RunFolder(run_dir)
         folder.write_config(cfg.replace(out=str(run_dir), device=device.type))
         reference = {"label": "RAD's code", "code": "MishaLaskin/rad", "commit": rad_commit(args.rad_dir),
                      "agent": "curl_sac.RadSacAgent", "data_augs": "crop", "num_layers": 4, "num_filters": 32,
                      "actor_beta": 0.9, "critic_beta": 0.9, "loop": "train.py's, in this tool"}
         write_atomic(folder.reference_path, json.dumps(reference, indent=2).encode())
-        with open(log_path, "w", newline="") as f:
-            csv.writer(f).writerow(COLUMNS)
-    with open(run_dir / "machine.jsonl", "a") as f:
-        f.write(json.dumps({"from_step": step, "device": str(device), "precision": "fp32", "stubbed": stubbed,
-                            **machine_info()}) + "\n")
-
-    def write(row: dict) -> None:
-        with open(log_path, "a", newline="") as f:
-            csv.writer(f).writerow(["" if row.get(c) is None else row[c] for c in COLUMNS])
+        log.start()
+    folder.add_start({"from_step": step, "device": str(device), "precision": "fp32", "stubbed": stubbed,
+                      **machine_info()}, first=not args.resume)
 
     t0, resumed = time.perf_counter(), args.resume and state["evaluated"]
 
@@ -283,14 +275,14 @@ def main(argv=None) -> int:
         nonlocal elapsed, t0
         elapsed, t0 = elapsed + time.perf_counter() - t0, time.perf_counter()
         save(ckpt_path, agent, buf, env, {"step": step, "episode": episode, "elapsed": elapsed,
-                                          "evaluated": evaluated}, log_path.stat().st_size)
+                                          "evaluated": evaluated}, log.offset())
 
     done, ep_reward, ep_steps, ep_start = True, 0.0, 0, time.perf_counter()
     while step <= cfg.steps:
         if step % cfg.eval_every == 0 or step == cfg.steps:  # RAD's train.py: evaluate, then go on
             if not resumed:  # the checkpoint was written just after this evaluation
                 returns = evaluate(agent, env, cfg.eval_episodes, cfg.crop_size, rad_utils)
-                write({"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
+                log.write({"kind": "eval", "step": step, "frame": step * repeat, "episode": episode,
                        "eval_mean": float(np.mean(returns)), "eval_std": float(np.std(returns)),
                        "wall_time": round(elapsed + time.perf_counter() - t0, 2)})
                 print(f"step {step}: eval {np.mean(returns):.1f} ± {np.std(returns):.1f}", flush=True)
@@ -315,7 +307,7 @@ def main(argv=None) -> int:
         if done:
             episode += 1
             now = time.perf_counter()
-            write({"kind": "train", "step": step, "frame": step * repeat, "episode": episode,
+            log.write({"kind": "train", "step": step, "frame": step * repeat, "episode": episode,
                    "episode_reward": ep_reward, "wall_time": round(elapsed + now - t0, 2),
                    "steps_per_sec": round(ep_steps / (now - ep_start), 2), **L.episode_means()})
             if asked:  # before this step's evaluation, if one is due
