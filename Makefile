@@ -5,8 +5,9 @@ PY := $(VENV)/bin/python
 # `pip install torch==2.13.0` takes the CPU wheel; a bare `torch` would pull a multi-GB CUDA build.
 TORCH ?= torch==2.13.0
 BUDGET ?= $(or $(MINIVITRL_BUDGET),lesson)
-# the shipped RAD runs drawn under the demo's curve: the reproduction grid's (results/cpu-100k)
-REFERENCE ?= results/cpu-100k
+# the shipped RAD runs drawn under the demo's curve: the reproduction grid's, cpu-200k once
+# its RAD runs are shipped there, cpu-100k until then
+REFERENCE ?= $(if $(wildcard results/cpu-200k/cartpole-swingup-rad-s*/metrics.csv),results/cpu-200k,results/cpu-100k)
 
 .PHONY: setup demo test exercises lab bench clean
 
