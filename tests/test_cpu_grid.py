@@ -28,3 +28,10 @@ def test_an_unknown_command_says_what_is_valid(tmp_path):
     done = _run("start", grid=tmp_path)
     assert done.returncode == 2 and "freeze | run | checkpoint" in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing written
+
+
+def test_run_without_the_venv_says_how_to_make_it(tmp_path):
+    done = subprocess.run(["bash", str(TOOL), "run"], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "GRID": str(tmp_path), "PY": str(tmp_path / "missing" / "python")})
+    assert done.returncode == 1 and "make setup" in done.stderr and str(tmp_path / "missing") in done.stderr
+    assert not any(tmp_path.iterdir())                                      # nothing started, nothing written

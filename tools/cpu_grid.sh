@@ -22,6 +22,9 @@ case "${1:-}" in
     ln -sfn "$here/.venv" "$GRID/code/.venv"
     cat "$GRID/code/VERSION";;
   run)
+    # the frozen code runs in the checkout's venv (freeze links it): a new work tree may not have one yet
+    [ -x "$PY" ] || { echo "cpu_grid: no python at $PY: run 'make setup' in the checkout that froze" \
+                           "$GRID/code (its .venv is linked there), then run again" >&2; exit 1; }
     export PYTHONPATH="$GRID/code" OMP_NUM_THREADS=2
     sweep=("$PY" -m minivitrl sweep --tasks cartpole-swingup --seeds 1 2 --budget "$BUDGET"
            --workers 1 --threads 2 --out "$GRID/$BUDGET" --no-progress)
