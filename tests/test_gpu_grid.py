@@ -98,3 +98,11 @@ def test_two_slices_resume_and_ship(tmp_path, monkeypatch):
     assert gpu_grid.main(argv + ["--time-limit", "600"]) == 0
     assert len(journal(results)) == 2  # nothing ran, nothing was rewritten
     assert (runs / "smoke" / RAD / "metrics.csv").read_text() == (results / "gpu-smoke" / RAD / "metrics.csv").read_text()
+
+
+def test_the_stages_are_the_cpu_grids_budgets_and_the_papers_100k_column():
+    import minivitrl as mv
+    steps = {stage: mv.make_config(budget, task="cartpole-swingup", **overrides).steps
+             for stage, (budget, overrides) in gpu_grid.STAGES.items()}
+    assert steps == {"cpu-100k": 12_500, "cpu-200k": 25_000, "paper-100k": 100_000, "smoke": 200}
+    assert mv.make_config(gpu_grid.STAGES["paper-100k"][0], task="cartpole-swingup").batch_size == 512

@@ -11,7 +11,8 @@ Calling it again continues: finished runs are skipped, the others resume from th
 checkpoints (see STOP below).
 
 Stages: `cpu-100k` (100 000 env frames = 12 500 agent steps, batch 128, the budget the CPU
-grid runs) and `paper-100k` (the paper's 100k agent steps at its batch 512, the point Table I
+grid started at), `cpu-200k` (25 000 agent steps, the budget the CPU grid runs: results/cpu-200k)
+and `paper-100k` (the paper's 100k agent steps at its batch 512, the point Table I
 reads its 100k column at); `smoke` is for the test.
 
 STOP. `train` writes a checkpoint after each evaluation (every 1 250 agent steps at
@@ -54,6 +55,7 @@ sys.path.insert(0, str(ROOT))
 
 STAGES = {  # name -> (budget, Config overrides)
     "cpu-100k": ("cpu-100k", {}),
+    "cpu-200k": ("cpu-200k", {}),
     "paper-100k": ("paper", {"steps": 100_000}),
     "smoke": ("smoke", {}),
 }
