@@ -26,7 +26,7 @@ def test_freeze_copies_the_checkout_names_its_commit_and_shares_the_venv(tmp_pat
 
 def test_an_unknown_command_says_what_is_valid(tmp_path):
     done = _run("start", grid=tmp_path)
-    assert done.returncode == 2 and "freeze | run | checkpoint" in done.stderr
+    assert done.returncode == 2 and "freeze | run | ship | checkpoint" in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing written
 
 
@@ -35,3 +35,46 @@ def test_run_without_the_venv_says_how_to_make_it(tmp_path):
                           env={**os.environ, "GRID": str(tmp_path), "PY": str(tmp_path / "missing" / "python")})
     assert done.returncode == 1 and "make setup" in done.stderr and str(tmp_path / "missing") in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing started, nothing written
+
+
+def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path):
+    import sys
+
+    import minivitrl as mv
+    from minivitrl import video
+
+    grid, results = tmp_path / "grid", tmp_path / "results"
+    run = grid / "smoke" / "cartpole-swingup-rad-s1"
+    mv.train(mv.make_config("smoke", task="cartpole-swingup", method="rad", seed=1, out=str(run)))
+    unfinished = grid / "smoke" / "cartpole-swingup-vit-s1"                 # a run still going: its log stops early
+    unfinished.mkdir()
+    (unfinished / "config.json").write_bytes((run / "config.json").read_bytes())
+    lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
+    (unfinished / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
+    ref = grid / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1"  # RAD's code: no checkpoint of ours
+    ref.mkdir(parents=True)
+    for f in ("config.json", "metrics.csv", "machine.jsonl"):
+        (ref / f).write_bytes((run / f).read_bytes())
+    (ref / "reference.json").write_text('{"label": "RAD\'s code"}')
+    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
+
+    def ship():
+        done = subprocess.run(["bash", str(TOOL), "ship"], capture_output=True, text=True, env=env, timeout=600)
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    out = ship()
+    shipped = results / "smoke" / "cartpole-swingup-rad-s1"
+    assert sorted(p.name for p in shipped.iterdir()) == ["config.json", "machine.jsonl", "metrics.csv",
+                                                         "watch.gif", "watch.json"]
+    assert (shipped / "metrics.csv").read_bytes() == (run / "metrics.csv").read_bytes()
+    assert video.load_episode(shipped / "watch.gif").frames.shape[0] == 125   # the final policy, one episode
+    assert not (results / "smoke" / "cartpole-swingup-vit-s1").exists()    # unfinished: left for later
+    shipped_ref = results / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1"
+    assert sorted(p.name for p in shipped_ref.iterdir()) == ["config.json", "machine.jsonl", "metrics.csv",
+                                                             "reference.json"]
+    assert (results / "smoke" / "table.md").is_file() and "cartpole-swingup" in (results / "smoke" / "table.md").read_text()
+    assert "shipped cartpole-swingup-rad-s1" in out
+    before = {p: p.stat().st_mtime_ns for p in results.rglob("*")}
+    assert "nothing new to ship" in ship()                                   # a second call changes nothing
+    assert {p: p.stat().st_mtime_ns for p in results.rglob("*")} == before

@@ -5,6 +5,7 @@
 #   GRID=~/mvruns tools/cpu_grid.sh freeze         # copy this checkout to $GRID/code (once)
 #   cd $GRID && nohup setsid code/tools/cpu_grid.sh run >> grid.log 2>&1 < /dev/null &
 #   $GRID/code/tools/cpu_grid.sh checkpoint        # minutes before a session ends: SIGUSR1
+#   tools/cpu_grid.sh ship                         # finished runs -> results/$BUDGET, report
 # A run's checkpoint holds its replay buffer (hundreds of MB): it lives in $GRID only, and a
 # new machine starts the unfinished run again (results/cpu-200k/README.md, interruptions).
 # One run at a time with 2 torch threads (the fastest way through one run on 2 cores); RAD's
@@ -14,6 +15,7 @@ GRID=${GRID:-$HOME/mvruns}
 BUDGET=${BUDGET:-cpu-200k}
 PY=${PY:-$GRID/code/.venv/bin/python}
 here=$(cd "$(dirname "$0")/.." && pwd)
+RESULTS=${RESULTS:-$here/results}
 case "${1:-}" in
   freeze)
     mkdir -p "$GRID/code"
@@ -41,10 +43,27 @@ case "${1:-}" in
     fi
     echo "== $(date -u +%FT%TZ) all methods"; "${sweep[@]}" --methods all
     echo "== $(date -u +%FT%TZ) grid done";;
+  ship)
+    # each finished run not yet shipped: its small files and a recording of its final policy
+    # (`watch`, with the code that trained it) into results/$BUDGET, then `report` there again;
+    # RAD's own code into results/$BUDGET-rad-reference (no recording: `watch` plays our agents)
+    steps=$("$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)")
+    dest=$RESULTS/$BUDGET shipped=0
+    for run in "$GRID/$BUDGET"/*/ "$GRID/$BUDGET-rad-reference"/*/; do
+      run=${run%/} name=$(basename "${run%/}") to=$dest
+      [[ $run == "$GRID/$BUDGET-rad-reference/"* ]] && to=$dest-rad-reference
+      grep -q "^eval,$steps," "$run/metrics.csv" 2>/dev/null || continue      # not finished
+      cmp -s "$run/metrics.csv" "$to/$name/metrics.csv" && continue           # shipped already
+      mkdir -p "$to/$name"
+      for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$run/$f" ] || cp "$run/$f" "$to/$name/"; done
+      [ "$to" != "$dest" ] || PYTHONPATH="$GRID/code" "$PY" -m minivitrl watch "$run" --out "$to/$name/watch.gif"
+      echo "shipped $name -> $to/$name"; shipped=1
+    done
+    if [ $shipped = 1 ]; then "$PY" -m minivitrl report "$dest" --unit step; else echo "nothing new to ship"; fi;;
   checkpoint)
     # the sweep passes SIGUSR1 to its worker, which checkpoints at the end of its episode
     # (rad_reference.py does the same)
     pkill -USR1 -f "minivitrl sweep|tools/rad_reference.py" && echo "SIGUSR1 sent $(date -u +%FT%TZ)" \
       || echo "nothing of the grid is running";;
-  *) echo "usage: GRID=DIR $0 freeze | run | checkpoint" >&2; exit 2;;
+  *) echo "usage: GRID=DIR $0 freeze | run | ship | checkpoint" >&2; exit 2;;
 esac
