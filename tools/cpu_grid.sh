@@ -16,6 +16,9 @@ BUDGET=${BUDGET:-cpu-200k}
 PY=${PY:-$GRID/code/.venv/bin/python}
 here=$(cd "$(dirname "$0")/.." && pwd)
 RESULTS=${RESULTS:-$here/results}
+# the budget's length on cartpole-swingup; a run is finished when it logged an evaluation there
+last_step() { "$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)"; }
+finished() { grep -q "^eval,$2," "$1/metrics.csv" 2>/dev/null; }
 case "${1:-}" in
   freeze)
     mkdir -p "$GRID/code"
@@ -33,9 +36,8 @@ case "${1:-}" in
     echo "== $(date -u +%FT%TZ) RAD seeds";  "${sweep[@]}" --methods rad
     # the RAD column's reference: one seed of RAD's own code (a clone, or an export with a
     # VERSION file naming its commit, in $GRID/rad), at the same settings and length
-    steps=$("$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)")
     ref=$GRID/$BUDGET-rad-reference
-    if [ -d "$GRID/rad" ] && ! grep -q "^eval,$steps," "$ref/cartpole-swingup-rad-reference-s1/metrics.csv" 2>/dev/null; then
+    if [ -d "$GRID/rad" ] && ! finished "$ref/cartpole-swingup-rad-reference-s1" "$(last_step)"; then
       echo "== $(date -u +%FT%TZ) RAD's code, seed 1"
       resume=(); [ -f "$ref/cartpole-swingup-rad-reference-s1/checkpoint.pt" ] && resume=(--resume)
       "$PY" "$GRID/code/tools/rad_reference.py" --rad-dir "$GRID/rad" --seed 1 --budget "$BUDGET" \
@@ -47,12 +49,11 @@ case "${1:-}" in
     # each finished run not yet shipped: its small files and a recording of its final policy
     # (`watch`, with the code that trained it) into results/$BUDGET, then `report` there again;
     # RAD's own code into results/$BUDGET-rad-reference (no recording: `watch` plays our agents)
-    steps=$("$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)")
-    dest=$RESULTS/$BUDGET shipped=0
+    steps=$(last_step) dest=$RESULTS/$BUDGET shipped=0
     for run in "$GRID/$BUDGET"/*/ "$GRID/$BUDGET-rad-reference"/*/; do
       run=${run%/} name=$(basename "${run%/}") to=$dest
       [[ $run == "$GRID/$BUDGET-rad-reference/"* ]] && to=$dest-rad-reference
-      grep -q "^eval,$steps," "$run/metrics.csv" 2>/dev/null || continue      # not finished
+      finished "$run" "$steps" || continue                                  # not finished
       cmp -s "$run/metrics.csv" "$to/$name/metrics.csv" && continue           # shipped already
       mkdir -p "$to/$name"
       for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$run/$f" ] || cp "$run/$f" "$to/$name/"; done

@@ -227,7 +227,7 @@ def main(argv=None) -> int:
                       eval_episodes=args.eval_episodes, device="cpu")
     run_dir = args.out / f"{cfg.task}-rad-reference-s{cfg.seed}"
     folder = RunFolder(run_dir)
-    ckpt_path, log = run_dir / "checkpoint.pt", MetricsLog(folder.log_path)
+    ckpt_path, log = folder.checkpoint_path, MetricsLog(folder.log_path)
     if ckpt_path.exists() != args.resume:
         sys.exit(f"rad_reference: {run_dir} " + ("already holds a run: pass --resume or choose another --out"
                                                   if ckpt_path.exists() else "holds no checkpoint to resume"))
