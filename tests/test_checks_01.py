@@ -250,4 +250,20 @@ WRONG = [
     ("check_done_flags", df_discount_not_flags, "a pair of booleans"),
 ]
 
+
+# a function that returns too few values is told which ones were asked for
+
+def rs_no_frame_count(env, action, repeat):
+    reward, time_step, _ = repeat_step(env, action, repeat)
+    return reward, time_step
+
+
+def rs_list(env, action, repeat):
+    return list(repeat_step(env, action, repeat))
+
+
+CORRECT["check_repeat_step"] += [rs_list]
+WRONG += [("check_repeat_step", rs_no_frame_count,
+           "expected three values (reward, time_step, frames), got 2 value(s)")]
+
 test_accepts, test_rejects = both_directions(CORRECT, WRONG)

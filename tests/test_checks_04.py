@@ -474,6 +474,14 @@ MISLEADING = [
     ("check_tanh_gaussian", tg_correction_of_u_unguarded, "of u itself", ["add 1e-6"]),
 ]
 
+
+def tg_action_only(mu, log_std, noise):
+    return tanh_gaussian(mu, log_std, noise)[0]
+
+
+WRONG += [("check_tanh_gaussian", tg_action_only,
+           "expected a pair (action, log_prob), got one Tensor; return action, log_prob")]
+
 test_accepts, test_rejects = both_directions(CORRECT, WRONG)
 test_not_misleading = never_says(MISLEADING)
 

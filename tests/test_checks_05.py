@@ -269,5 +269,13 @@ WRONG += [
 
 MISLEADING = [("check_crop_pair", cp_centre_without_generator, "training never augments", ["next_obs has the centre"])]
 
+
+def cp_obs_only(obs, next_obs, size=84, generator=None):
+    return crop_pair(obs, next_obs, size, generator)[0]
+
+
+WRONG += [("check_crop_pair", cp_obs_only,
+           "expected a pair (obs cropped, next_obs cropped), got one Tensor")]
+
 test_accepts, test_rejects = both_directions(CORRECT, WRONG)
 test_not_misleading = never_says(MISLEADING)

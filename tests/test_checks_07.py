@@ -355,5 +355,12 @@ MISLEADING = [
     ("check_mae_loss", ml_std_without_eps, "right on every other case", ["fix that first"]),
 ]
 
+
+def nce_loss_only(q, k, W):
+    return info_nce(q, k, W)[1]
+
+
+WRONG += [("check_info_nce", nce_loss_only, "expected a pair (logits, loss), got one Tensor")]
+
 test_accepts, test_rejects = both_directions(CORRECT, WRONG)
 test_not_misleading = never_says(MISLEADING)

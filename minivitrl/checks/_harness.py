@@ -46,6 +46,20 @@ class Checker:
             self.fail(case, f"raised {type(exc).__name__}: {exc}{self._where(exc)}")
             return False, None
 
+    def unpack(self, case: str, got, names: tuple[str, ...]):
+        """`got` as a tuple of len(names) values, or None after saying what came back instead:
+        a learner who returns only the action where (action, log_prob) is asked reads which
+        values were expected, not a `cannot unpack` error from inside the check."""
+        if isinstance(got, (tuple, list)) and len(got) == len(names):
+            return tuple(got)
+        n = len(names)
+        expected = {2: "a pair", 3: "three values"}.get(n, f"{n} values")
+        came = (f"{len(got)} value(s)" if isinstance(got, (tuple, list))
+                else f"one {type(got).__name__}")
+        self.fail(case, f"expected {expected} ({', '.join(names)}), got {came}; "
+                        f"return {', '.join(names)}")
+        return None
+
     def _where(self, exc: BaseException) -> str:
         """' (line n of my_fn)': the learner's last line that ran before the exception."""
         code = getattr(self.fn, "__code__", None)

@@ -149,8 +149,8 @@ def _repeat_case(chk, repeat: int, n_steps: int) -> bool:
                 chk.failures[-1] += ("; stop the loop at time_step.last(): stepping a finished "
                                      "dm_control env restarts it, with reward None")
             return False
-        if not (isinstance(got, tuple) and len(got) == 3):
-            chk.fail(case, f"expected a tuple (reward, time_step, frames), got {type(got).__name__}")
+        got = chk.unpack(case, got, ("reward", "time_step", "frames"))
+        if got is None:
             return False
         got_r, got_ts, got_frames = got
         if hasattr(got_frames, "step_type") or hasattr(got_r, "step_type"):

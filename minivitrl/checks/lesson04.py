@@ -84,8 +84,8 @@ def check_tanh_gaussian(chk) -> None:
         ran, got = chk.call(case, mu_, ls_, noise.clone())
         if not ran:
             continue
-        if not (isinstance(got, tuple) and len(got) == 2):
-            chk.fail(case, f"expected a pair (action, log_prob), got {type(got).__name__}")
+        got = chk.unpack(case, got, ("action", "log_prob"))
+        if got is None:
             continue
         a, lp = got
         u = mu + noise * log_std.exp()

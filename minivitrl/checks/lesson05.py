@@ -133,8 +133,8 @@ def check_crop_pair(chk) -> None:
         if not torch.equal(obs, obs0) or not torch.equal(next_obs, next0):
             chk.fail(case, "an input batch was modified in place; return new tensors")
             continue
-        if not (isinstance(got, (tuple, list)) and len(got) == 2):
-            chk.fail(case, f"expected a pair (obs cropped, next_obs cropped), got {type(got).__name__}")
+        got = chk.unpack(case, got, ("obs cropped", "next_obs cropped"))
+        if got is None:
             continue
         a, n = got
         if isinstance(n, torch.Tensor) and n.shape[-1] == h and h != size:

@@ -238,8 +238,8 @@ def check_info_nce(chk) -> None:
         ran, got = chk.call(case, q_, k.clone(), w_)
         if not ran:
             continue
-        if not (isinstance(got, tuple) and len(got) == 2):
-            chk.fail(case, f"expected a pair (logits, loss), got {type(got).__name__}")
+        got = chk.unpack(case, got, ("logits", "loss"))
+        if got is None:
             continue
         logits, loss = got
         logit_variants, loss_variants = _nce_variants(q, k, W, want_logits, want_loss, labels)
