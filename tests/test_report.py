@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import minivitrl
-from minivitrl import report, stats
+from minivitrl import report
 from minivitrl.config import make_config
 from minivitrl.experiment.runfolder import COLUMNS
 

@@ -111,7 +111,6 @@ def check_mae_loss(chk) -> None:
 def _d2v_variants(layers, k, mode) -> dict:
     n = k if mode == "mean" else k + 1
     ln = [F.layer_norm(a, a.shape[-1:]) for a in layers]
-    top = ln[-n:]
     mean_or_sum = (lambda xs: sum(xs) / len(xs)) if mode == "mean" else (lambda xs: sum(xs))
     out = {
         "the bottom blocks (the first K): the target averages the top K block outputs, the last ones":

@@ -67,7 +67,7 @@ def check_mix_indices(chk) -> None:
 
 
 def _mix_problem(got, want, expert, random, ratio, size, held) -> str:
-    (e, r), (we, wr) = got, want
+    (e, r), (we, _) = got, want
     n_e = len(we)
     if len(e) != n_e:
         hint = (f": int(ratio * size) truncates {ratio * size!r} to {int(ratio * size)}; round it"
