@@ -1,8 +1,12 @@
 """tools/cpu_grid.sh (issue 15): the CPU grid's driver lives in the repo, so a new machine needs
 one command; `freeze` copies what a run needs and says which code it is."""
 import os
+import shutil
 import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "cpu_grid.sh"
@@ -11,6 +15,16 @@ TOOL = ROOT / "tools" / "cpu_grid.sh"
 def _run(*args, grid):
     return subprocess.run(["bash", str(TOOL), *args], capture_output=True, text=True,
                           env={**os.environ, "GRID": str(grid)}, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """One finished `smoke` RAD run (with its checkpoint), trained once for this module."""
+    import minivitrl as mv
+
+    run = tmp_path_factory.mktemp("trained") / "cartpole-swingup-rad-s1"
+    mv.train(mv.make_config("smoke", task="cartpole-swingup", method="rad", seed=1, out=str(run)))
+    return run
 
 
 def test_freeze_copies_the_checkout_names_its_commit_and_shares_the_venv(tmp_path):
@@ -26,7 +40,7 @@ def test_freeze_copies_the_checkout_names_its_commit_and_shares_the_venv(tmp_pat
 
 def test_an_unknown_command_says_what_is_valid(tmp_path):
     done = _run("start", grid=tmp_path)
-    assert done.returncode == 2 and "freeze | run | ship | checkpoint" in done.stderr
+    assert done.returncode == 2 and "freeze | run | ship | checkpoint | adopt" in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing written
 
 
@@ -37,15 +51,12 @@ def test_run_without_the_venv_says_how_to_make_it(tmp_path):
     assert not any(tmp_path.iterdir())                                      # nothing started, nothing written
 
 
-def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path):
-    import sys
-
-    import minivitrl as mv
+def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path, smoke_run):
     from minivitrl import video
 
     grid, results = tmp_path / "grid", tmp_path / "results"
     run = grid / "smoke" / "cartpole-swingup-rad-s1"
-    mv.train(mv.make_config("smoke", task="cartpole-swingup", method="rad", seed=1, out=str(run)))
+    shutil.copytree(smoke_run, run)
     unfinished = grid / "smoke" / "cartpole-swingup-vit-s1"                 # a run still going: its log stops early
     unfinished.mkdir()
     (unfinished / "config.json").write_bytes((run / "config.json").read_bytes())
@@ -78,3 +89,45 @@ def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path):
     before = {p: p.stat().st_mtime_ns for p in results.rglob("*")}
     assert "nothing new to ship" in ship()                                   # a second call changes nothing
     assert {p: p.stat().st_mtime_ns for p in results.rglob("*")} == before
+
+
+def test_adopt_puts_shipped_runs_back_as_done_and_leaves_the_grids_own_alone(tmp_path, smoke_run):
+    """A new machine starts with an empty grid folder; without `adopt` the sweep would train a run
+    already in results/ again from step 0 (it did, on 2026-12-22: docs/pitfalls.md)."""
+    import minivitrl as mv
+    from minivitrl.experiment.runfolder import RunFolder
+
+    grid, results = tmp_path / "grid", tmp_path / "results"
+    shipped = results / "smoke" / "cartpole-swingup-rad-s1"
+    shipped.mkdir(parents=True)
+    for f in ("config.json", "metrics.csv", "machine.jsonl"):
+        (shipped / f).write_bytes((smoke_run / f).read_bytes())
+    short = results / "smoke" / "cartpole-swingup-vit-s1"                  # not finished: never adopted
+    short.mkdir()
+    (short / "config.json").write_bytes((smoke_run / "config.json").read_bytes())
+    lines = (smoke_run / "metrics.csv").read_text().splitlines(keepends=True)
+    (short / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
+    ref = results / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1"
+    shutil.copytree(shipped, ref)
+    (ref / "reference.json").write_text('{"label": "RAD\'s code"}')
+    own = grid / "smoke" / "cartpole-swingup-rad-s2"                       # the grid's own run, going on
+    own.mkdir(parents=True)
+    (own / "metrics.csv").write_text("kind,step\n")
+    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
+
+    def adopt():
+        done = subprocess.run(["bash", str(TOOL), "adopt"], capture_output=True, text=True, env=env, timeout=120)
+        assert done.returncode == 0, done.stderr
+        return done.stdout
+
+    out = adopt()
+    back = grid / "smoke" / "cartpole-swingup-rad-s1"
+    assert sorted(p.name for p in back.iterdir()) == ["config.json", "machine.jsonl", "metrics.csv"]
+    assert (back / "metrics.csv").read_bytes() == (shipped / "metrics.csv").read_bytes()
+    cfg = mv.make_config("smoke", task="cartpole-swingup", method="rad", seed=1, out=str(back))
+    assert RunFolder(back).state(cfg).name == "done"                        # the sweep skips it
+    assert (grid / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1" / "reference.json").is_file()
+    assert not (grid / "smoke" / "cartpole-swingup-vit-s1").exists()
+    assert (own / "metrics.csv").read_text() == "kind,step\n"             # untouched
+    assert out.count("adopted") == 2
+    assert adopt() == ""                                                    # a second call changes nothing

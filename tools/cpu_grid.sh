@@ -6,6 +6,7 @@
 #   cd $GRID && nohup setsid code/tools/cpu_grid.sh run >> grid.log 2>&1 < /dev/null &
 #   $GRID/code/tools/cpu_grid.sh checkpoint        # minutes before a session ends: SIGUSR1
 #   tools/cpu_grid.sh ship                         # finished runs -> results/$BUDGET, report
+#   (run starts with `adopt`: runs shipped to results/$BUDGET go back into an empty $GRID as done)
 # A run's checkpoint holds its replay buffer (hundreds of MB): it lives in $GRID only, and a
 # new machine starts the unfinished run again (results/cpu-200k/README.md, interruptions).
 # One run at a time with 2 torch threads (the fastest way through one run on 2 cores); RAD's
@@ -19,7 +20,23 @@ RESULTS=${RESULTS:-$here/results}
 # the budget's length on cartpole-swingup; a run is finished when it logged an evaluation there
 last_step() { "$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)"; }
 finished() { grep -q "^eval,$2," "$1/metrics.csv" 2>/dev/null; }
+# a new machine has an empty $GRID: a run already shipped to results/ is finished, so its small
+# files go back where the sweep and this driver look, and it is skipped instead of run again
+adopt() {
+  local steps shipped name to
+  steps=$(last_step)
+  for shipped in "$RESULTS/$BUDGET"/*/ "$RESULTS/$BUDGET-rad-reference"/*/; do
+    shipped=${shipped%/} name=$(basename "$shipped") to=$GRID/$BUDGET/$name
+    [[ $shipped == "$RESULTS/$BUDGET-rad-reference/"* ]] && to=$GRID/$BUDGET-rad-reference/$name
+    finished "$shipped" "$steps" || continue
+    [ -e "$to" ] && continue                                    # the grid's own folder wins
+    mkdir -p "$to"
+    for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$shipped/$f" ] || cp "$shipped/$f" "$to/"; done
+    echo "adopted $name from $shipped (finished, shipped)"
+  done
+}
 case "${1:-}" in
+  adopt) adopt;;
   freeze)
     mkdir -p "$GRID/code"
     (cd "$here" && git ls-files -z --cached --others --exclude-standard | tar -c --null -T - ) | tar -x -C "$GRID/code"
@@ -31,6 +48,7 @@ case "${1:-}" in
     [ -x "$PY" ] || { echo "cpu_grid: no python at $PY: run 'make setup' in the checkout that froze" \
                            "$GRID/code (its .venv is linked there), then run again" >&2; exit 1; }
     export PYTHONPATH="$GRID/code" OMP_NUM_THREADS=2
+    adopt
     sweep=("$PY" -m minivitrl sweep --tasks cartpole-swingup --seeds 1 2 --budget "$BUDGET"
            --workers 1 --threads 2 --out "$GRID/$BUDGET" --no-progress)
     echo "== $(date -u +%FT%TZ) RAD seeds";  "${sweep[@]}" --methods rad
@@ -66,5 +84,5 @@ case "${1:-}" in
     # (rad_reference.py does the same)
     pkill -USR1 -f "minivitrl sweep|tools/rad_reference.py" && echo "SIGUSR1 sent $(date -u +%FT%TZ)" \
       || echo "nothing of the grid is running";;
-  *) echo "usage: GRID=DIR $0 freeze | run | ship | checkpoint" >&2; exit 2;;
+  *) echo "usage: GRID=DIR $0 freeze | run | ship | checkpoint | adopt" >&2; exit 2;;
 esac
