@@ -17,6 +17,29 @@ def _run(*args, grid):
                           env={**os.environ, "GRID": str(grid)}, timeout=120)
 
 
+def _short_copy(run, to):
+    """A copy of `run` that is still going: its log stops before the last evaluation."""
+    to.mkdir(parents=True)
+    (to / "config.json").write_bytes((run / "config.json").read_bytes())
+    lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
+    (to / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
+
+
+def _reference_copy(run, to):
+    """`run`'s small files as a run of RAD's own code would leave them (no checkpoint of ours)."""
+    to.mkdir(parents=True)
+    for f in ("config.json", "metrics.csv", "machine.jsonl"):
+        (to / f).write_bytes((run / f).read_bytes())
+    (to / "reference.json").write_text('{"label": "RAD\'s code"}')
+
+
+def _call(command, grid, results, timeout):
+    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
+    done = subprocess.run(["bash", str(TOOL), command], capture_output=True, text=True, env=env, timeout=timeout)
+    assert done.returncode == 0, done.stderr
+    return done.stdout
+
+
 @pytest.fixture(scope="module")
 def smoke_run(tmp_path_factory):
     """One finished `smoke` RAD run (with its checkpoint), trained once for this module."""
@@ -57,22 +80,11 @@ def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path, s
     grid, results = tmp_path / "grid", tmp_path / "results"
     run = grid / "smoke" / "cartpole-swingup-rad-s1"
     shutil.copytree(smoke_run, run)
-    unfinished = grid / "smoke" / "cartpole-swingup-vit-s1"                 # a run still going: its log stops early
-    unfinished.mkdir()
-    (unfinished / "config.json").write_bytes((run / "config.json").read_bytes())
-    lines = (run / "metrics.csv").read_text().splitlines(keepends=True)
-    (unfinished / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
-    ref = grid / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1"  # RAD's code: no checkpoint of ours
-    ref.mkdir(parents=True)
-    for f in ("config.json", "metrics.csv", "machine.jsonl"):
-        (ref / f).write_bytes((run / f).read_bytes())
-    (ref / "reference.json").write_text('{"label": "RAD\'s code"}')
-    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
+    _short_copy(run, grid / "smoke" / "cartpole-swingup-vit-s1")           # a run still going
+    _reference_copy(run, grid / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1")
 
     def ship():
-        done = subprocess.run(["bash", str(TOOL), "ship"], capture_output=True, text=True, env=env, timeout=600)
-        assert done.returncode == 0, done.stderr
-        return done.stdout
+        return _call("ship", grid, results, timeout=600)
 
     out = ship()
     shipped = results / "smoke" / "cartpole-swingup-rad-s1"
@@ -102,23 +114,14 @@ def test_adopt_puts_shipped_runs_back_as_done_and_leaves_the_grids_own_alone(tmp
     shipped.mkdir(parents=True)
     for f in ("config.json", "metrics.csv", "machine.jsonl"):
         (shipped / f).write_bytes((smoke_run / f).read_bytes())
-    short = results / "smoke" / "cartpole-swingup-vit-s1"                  # not finished: never adopted
-    short.mkdir()
-    (short / "config.json").write_bytes((smoke_run / "config.json").read_bytes())
-    lines = (smoke_run / "metrics.csv").read_text().splitlines(keepends=True)
-    (short / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
-    ref = results / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1"
-    shutil.copytree(shipped, ref)
-    (ref / "reference.json").write_text('{"label": "RAD\'s code"}')
+    _short_copy(smoke_run, results / "smoke" / "cartpole-swingup-vit-s1")   # not finished: never adopted
+    _reference_copy(smoke_run, results / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1")
     own = grid / "smoke" / "cartpole-swingup-rad-s2"                       # the grid's own run, going on
     own.mkdir(parents=True)
     (own / "metrics.csv").write_text("kind,step\n")
-    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
 
     def adopt():
-        done = subprocess.run(["bash", str(TOOL), "adopt"], capture_output=True, text=True, env=env, timeout=120)
-        assert done.returncode == 0, done.stderr
-        return done.stdout
+        return _call("adopt", grid, results, timeout=120)
 
     out = adopt()
     back = grid / "smoke" / "cartpole-swingup-rad-s1"
