@@ -25,11 +25,16 @@ def _short_copy(run, to):
     (to / "metrics.csv").write_text("".join(l for l in lines if not l.startswith("eval,200,")))
 
 
-def _reference_copy(run, to):
-    """`run`'s small files as a run of RAD's own code would leave them (no checkpoint of ours)."""
+def _small_copy(run, to):
+    """`run`'s small files, as `ship` leaves them in results/ (no checkpoint)."""
     to.mkdir(parents=True)
     for f in ("config.json", "metrics.csv", "machine.jsonl"):
         (to / f).write_bytes((run / f).read_bytes())
+
+
+def _reference_copy(run, to):
+    """`run`'s small files as a run of RAD's own code would leave them (no checkpoint of ours)."""
+    _small_copy(run, to)
     (to / "reference.json").write_text('{"label": "RAD\'s code"}')
 
 
@@ -111,9 +116,7 @@ def test_adopt_puts_shipped_runs_back_as_done_and_leaves_the_grids_own_alone(tmp
 
     grid, results = tmp_path / "grid", tmp_path / "results"
     shipped = results / "smoke" / "cartpole-swingup-rad-s1"
-    shipped.mkdir(parents=True)
-    for f in ("config.json", "metrics.csv", "machine.jsonl"):
-        (shipped / f).write_bytes((smoke_run / f).read_bytes())
+    _small_copy(smoke_run, shipped)
     _short_copy(smoke_run, results / "smoke" / "cartpole-swingup-vit-s1")   # not finished: never adopted
     _reference_copy(smoke_run, results / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1")
     own = grid / "smoke" / "cartpole-swingup-rad-s2"                       # the grid's own run, going on

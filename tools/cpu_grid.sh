@@ -20,19 +20,20 @@ RESULTS=${RESULTS:-$here/results}
 # the budget's length on cartpole-swingup; a run is finished when it logged an evaluation there
 last_step() { "$PY" -c "import minivitrl as mv; print(mv.make_config('$BUDGET', task='cartpole-swingup').steps)"; }
 finished() { grep -q "^eval,$2," "$1/metrics.csv" 2>/dev/null; }
+# a run's folder is $BUDGET/<run> or $BUDGET-rad-reference/<run> below $GRID and below $RESULTS
+# alike: ship copies its small files one way, adopt the other
+copy_small() { mkdir -p "$2"; for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$1/$f" ] || cp "$1/$f" "$2/"; done; }
 # a new machine has an empty $GRID: a run already shipped to results/ is finished, so its small
 # files go back where the sweep and this driver look, and it is skipped instead of run again
 adopt() {
-  local steps shipped name to
+  local steps shipped to
   steps=$(last_step)
   for shipped in "$RESULTS/$BUDGET"/*/ "$RESULTS/$BUDGET-rad-reference"/*/; do
-    shipped=${shipped%/} name=$(basename "$shipped") to=$GRID/$BUDGET/$name
-    [[ $shipped == "$RESULTS/$BUDGET-rad-reference/"* ]] && to=$GRID/$BUDGET-rad-reference/$name
+    shipped=${shipped%/} to=$GRID/${shipped#"$RESULTS/"}
     finished "$shipped" "$steps" || continue
     [ -e "$to" ] && continue                                    # the grid's own folder wins
-    mkdir -p "$to"
-    for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$shipped/$f" ] || cp "$shipped/$f" "$to/"; done
-    echo "adopted $name from $shipped (finished, shipped)"
+    copy_small "$shipped" "$to"
+    echo "adopted $(basename "$shipped") from $shipped (finished, shipped)"
   done
 }
 case "${1:-}" in
@@ -67,18 +68,16 @@ case "${1:-}" in
     # each finished run not yet shipped: its small files and a recording of its final policy
     # (`watch`, with the code that trained it) into results/$BUDGET, then `report` there again;
     # RAD's own code into results/$BUDGET-rad-reference (no recording: `watch` plays our agents)
-    steps=$(last_step) dest=$RESULTS/$BUDGET shipped=0
+    steps=$(last_step) shipped=0
     for run in "$GRID/$BUDGET"/*/ "$GRID/$BUDGET-rad-reference"/*/; do
-      run=${run%/} name=$(basename "${run%/}") to=$dest
-      [[ $run == "$GRID/$BUDGET-rad-reference/"* ]] && to=$dest-rad-reference
+      run=${run%/} rel=${run#"$GRID/"} to=$RESULTS/${run#"$GRID/"}
       finished "$run" "$steps" || continue                                  # not finished
-      cmp -s "$run/metrics.csv" "$to/$name/metrics.csv" && continue           # shipped already
-      mkdir -p "$to/$name"
-      for f in config.json reference.json metrics.csv machine.jsonl; do [ ! -f "$run/$f" ] || cp "$run/$f" "$to/$name/"; done
-      [ "$to" != "$dest" ] || PYTHONPATH="$GRID/code" "$PY" -m minivitrl watch "$run" --out "$to/$name/watch.gif"
-      echo "shipped $name -> $to/$name"; shipped=1
+      cmp -s "$run/metrics.csv" "$to/metrics.csv" && continue                 # shipped already
+      copy_small "$run" "$to"
+      [[ $rel != "$BUDGET/"* ]] || PYTHONPATH="$GRID/code" "$PY" -m minivitrl watch "$run" --out "$to/watch.gif"
+      echo "shipped $(basename "$run") -> $to"; shipped=1
     done
-    if [ $shipped = 1 ]; then "$PY" -m minivitrl report "$dest" --unit step; else echo "nothing new to ship"; fi;;
+    if [ $shipped = 1 ]; then "$PY" -m minivitrl report "$RESULTS/$BUDGET" --unit step; else echo "nothing new to ship"; fi;;
   checkpoint)
     # the sweep passes SIGUSR1 to its worker, which checkpoints at the end of its episode
     # (rad_reference.py does the same)
