@@ -12,9 +12,10 @@ ROOT = Path(__file__).resolve().parents[1]
 TOOL = ROOT / "tools" / "cpu_grid.sh"
 
 
-def _run(*args, grid):
-    return subprocess.run(["bash", str(TOOL), *args], capture_output=True, text=True,
-                          env={**os.environ, "GRID": str(grid)}, timeout=120)
+def _driver(command, grid, timeout=120, **env):
+    """`cpu_grid.sh command` with $GRID (and any other of its variables) set, as a user runs it."""
+    return subprocess.run(["bash", str(TOOL), command], capture_output=True, text=True, timeout=timeout,
+                          env={**os.environ, "GRID": str(grid), **env})
 
 
 def _short_copy(run, to):
@@ -38,9 +39,9 @@ def _reference_copy(run, to):
     (to / "reference.json").write_text('{"label": "RAD\'s code"}')
 
 
-def _call(command, grid, results, timeout):
-    env = {**os.environ, "GRID": str(grid), "BUDGET": "smoke", "RESULTS": str(results), "PY": sys.executable}
-    done = subprocess.run(["bash", str(TOOL), command], capture_output=True, text=True, env=env, timeout=timeout)
+def _smoke_driver(command, grid, results, timeout):
+    """The driver at the `smoke` budget in this interpreter, writing to `results`; it must succeed."""
+    done = _driver(command, grid, timeout, BUDGET="smoke", RESULTS=str(results), PY=sys.executable)
     assert done.returncode == 0, done.stderr
     return done.stdout
 
@@ -56,7 +57,7 @@ def smoke_run(tmp_path_factory):
 
 
 def test_freeze_copies_the_checkout_names_its_commit_and_shares_the_venv(tmp_path):
-    done = _run("freeze", grid=tmp_path)
+    done = _driver("freeze", tmp_path)
     assert done.returncode == 0, done.stderr
     code = tmp_path / "code"
     for rel in ("minivitrl/config.py", "minivitrl/experiment/train.py", "tools/cpu_grid.sh", "tools/rad_reference.py"):
@@ -67,14 +68,13 @@ def test_freeze_copies_the_checkout_names_its_commit_and_shares_the_venv(tmp_pat
 
 
 def test_an_unknown_command_says_what_is_valid(tmp_path):
-    done = _run("start", grid=tmp_path)
+    done = _driver("start", tmp_path)
     assert done.returncode == 2 and "freeze | run | ship | checkpoint | adopt" in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing written
 
 
 def test_run_without_the_venv_says_how_to_make_it(tmp_path):
-    done = subprocess.run(["bash", str(TOOL), "run"], capture_output=True, text=True, timeout=60,
-                          env={**os.environ, "GRID": str(tmp_path), "PY": str(tmp_path / "missing" / "python")})
+    done = _driver("run", tmp_path, 60, PY=str(tmp_path / "missing" / "python"))
     assert done.returncode == 1 and "make setup" in done.stderr and str(tmp_path / "missing") in done.stderr
     assert not any(tmp_path.iterdir())                                      # nothing started, nothing written
 
@@ -89,7 +89,7 @@ def test_ship_copies_each_finished_run_once_records_ours_and_reports(tmp_path, s
     _reference_copy(run, grid / "smoke-rad-reference" / "cartpole-swingup-rad-reference-s1")
 
     def ship():
-        return _call("ship", grid, results, timeout=600)
+        return _smoke_driver("ship", grid, results, timeout=600)
 
     out = ship()
     shipped = results / "smoke" / "cartpole-swingup-rad-s1"
@@ -124,7 +124,7 @@ def test_adopt_puts_shipped_runs_back_as_done_and_leaves_the_grids_own_alone(tmp
     (own / "metrics.csv").write_text("kind,step\n")
 
     def adopt():
-        return _call("adopt", grid, results, timeout=120)
+        return _smoke_driver("adopt", grid, results, timeout=120)
 
     out = adopt()
     back = grid / "smoke" / "cartpole-swingup-rad-s1"

@@ -10,7 +10,8 @@
 # A run's checkpoint holds its replay buffer (hundreds of MB): it lives in $GRID only, and a
 # new machine starts the unfinished run again (results/cpu-200k/README.md, interruptions).
 # One run at a time with 2 torch threads (the fastest way through one run on 2 cores); RAD's
-# two seeds first, because the budget's decision rule reads them; then the ViT methods.
+# two seeds first, because the budget's decision rule reads them; then the ViT methods, which
+# Table I needs; RAD's own code last, a check of the RAD column that no other run waits for.
 set -euo pipefail
 GRID=${GRID:-$HOME/mvruns}
 BUDGET=${BUDGET:-cpu-200k}
@@ -53,6 +54,7 @@ case "${1:-}" in
     sweep=("$PY" -m minivitrl sweep --tasks cartpole-swingup --seeds 1 2 --budget "$BUDGET"
            --workers 1 --threads 2 --out "$GRID/$BUDGET" --no-progress)
     echo "== $(date -u +%FT%TZ) RAD seeds";  "${sweep[@]}" --methods rad
+    echo "== $(date -u +%FT%TZ) all methods"; "${sweep[@]}" --methods all
     # the RAD column's reference: one seed of RAD's own code (a clone, or an export with a
     # VERSION file naming its commit, in $GRID/rad), at the same settings and length
     ref=$GRID/$BUDGET-rad-reference
@@ -62,7 +64,6 @@ case "${1:-}" in
       "$PY" "$GRID/code/tools/rad_reference.py" --rad-dir "$GRID/rad" --seed 1 --budget "$BUDGET" \
         --out "$ref" "${resume[@]}" >> "$ref.log" 2>&1
     fi
-    echo "== $(date -u +%FT%TZ) all methods"; "${sweep[@]}" --methods all
     echo "== $(date -u +%FT%TZ) grid done";;
   ship)
     # each finished run not yet shipped: its small files and a recording of its final policy
