@@ -71,7 +71,7 @@ case "${1:-}" in
     # RAD's own code into results/$BUDGET-rad-reference (no recording: `watch` plays our agents)
     steps=$(last_step) shipped=0
     for run in "$GRID/$BUDGET"/*/ "$GRID/$BUDGET-rad-reference"/*/; do
-      run=${run%/} rel=${run#"$GRID/"} to=$RESULTS/${run#"$GRID/"}
+      run=${run%/} rel=${run#"$GRID/"} to=$RESULTS/$rel
       finished "$run" "$steps" || continue                                  # not finished
       cmp -s "$run/metrics.csv" "$to/metrics.csv" && continue                 # shipped already
       copy_small "$run" "$to"
