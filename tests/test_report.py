@@ -218,3 +218,18 @@ def test_a_reference_run_is_labelled_by_its_code_and_never_counted_as_ours(tmp_p
     (ref / "reference.json").write_text("[1]")
     with pytest.raises(RunFolderError, match="not a reference run's record"):
         load_run(ref)
+
+
+def test_curves_title_fits_a_one_task_figure(tmp_path):
+    """One task's panel is narrower than 'budget cpu-200k (25,000 agent steps, batch 128): ...':
+    the title is wrapped, so none of it falls outside the saved figure."""
+    import matplotlib
+    matplotlib.use("Agg")
+    grid(tmp_path, {"rad": [100, 200]}, steps=(0, 12_500, 25_000))
+    data = report.collect(tmp_path, [None], unit="step")
+    fig = report.plot_curves(data, RANDOM)
+    fig.canvas.draw()
+    title = fig.texts[0]
+    box, frame = title.get_window_extent(), fig.bbox
+    assert "agent steps" in title.get_text() and "over seeds" in title.get_text()
+    assert box.x0 >= frame.x0 and box.x1 <= frame.x1, (box, frame)

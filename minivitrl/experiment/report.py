@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import textwrap
 from importlib import resources
 from pathlib import Path
 
@@ -344,7 +345,9 @@ def plot_curves(data, random: dict, out=None):
         ax.legend(fontsize=7)
     for ax in axes.flat[len(data["tasks"]):]:
         ax.axis("off")
-    fig.suptitle(f"budget {', '.join(data['budgets'])}: mean ± std over seeds", fontsize=10)
+    # wrapped to the figure's width: one task's panel is narrower than the budget's name
+    fig.suptitle(textwrap.fill(f"budget {', '.join(data['budgets'])}: mean ± std over seeds", 50 * cols),
+                 fontsize=10)
     fig.tight_layout()
     if out is not None:
         fig.savefig(out, dpi=120)
