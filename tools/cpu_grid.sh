@@ -8,7 +8,7 @@
 #   tools/cpu_grid.sh ship                         # finished runs -> results/$BUDGET, report
 #   (run starts with `adopt`: runs shipped to results/$BUDGET go back into an empty $GRID as done)
 # A run's checkpoint holds its replay buffer (hundreds of MB): it lives in $GRID only, and a
-# new machine starts the unfinished run again (results/cpu-200k/README.md, interruptions).
+# new machine starts the unfinished run again (results/cpu-200k/runs.md).
 # One run at a time with 2 torch threads (the fastest way through one run on 2 cores); RAD's
 # two seeds first, because the budget's decision rule reads them; then the ViT methods, which
 # Table I needs; RAD's own code last, a check of the RAD column that no other run waits for.
